@@ -1,0 +1,529 @@
+// radius_edges / radius_edges_backward kernels.
+//
+// Canonical squared distance: warp_d2(a, b) = sum_d (a_d - b_d)^2 computed by one warp (lane l
+// sums d = l, l+32, ... with fma in the compute type, then a fixed xor butterfly). Every final
+// hit decision and every output distance comes from warp_d2, or from a screen whose error bound
+// guarantees the same decision, so the count, fill and select passes always agree.
+//
+// float (fp16 / bf16 are upcast to float first): tensor-core screen. A block takes a 128 x 128
+// tile (A rows x B columns) of one pair; 8 warps compute the dot products with TF32 WMMA
+// (m16n16k8, K in chunks of 32 through shared memory), the accumulators go to shared memory and
+// each warp classifies one row at a time (lanes = columns): d2 ~ |a|^2 + |b|^2 - 2 a.b versus
+// r^2 with a rigorous margin (TF32 rounding + fp32 accumulation bound, times 2): clear hits /
+// misses are decided by the screen, the band in between by warp_d2. Count mode writes the hit
+// count of each (row, column tile) slot; fill mode writes the row's hits in ascending dst at
+// row_start + (hits of earlier column tiles of the row) + ballot rank, with dist =
+// sqrt(warp_d2).
+// double: one warp per A row scans the pair's B nodes in order with warp_d2 (exact, simple).
+//
+// Between the passes: a per-row kernel turns slot counts into per-row hits and within-row slot
+// offsets; rows keep min(hits, k) edges; at::cumsum gives the row ends; one host sync reads the
+// total and the non-finite flags.
+//
+// max_neighbors = k: rows with hits <= k are written by the fill pass; rows with hits > k by the
+// select kernel (one block per row, persistent grid): the keys (bits of warp_d2 if <= r^2, else
+// UINT64_MAX; non-negative floats order like their bits) of all the pair's B nodes go to a
+// per-block global scratch row; a binary search over the key bits finds T, the k-th smallest
+// key; the block then writes, in ascending dst, the nodes with key < T and the first
+// k - #(key < T) nodes with key == T (ties to the smaller dst).
+//
+// backward: grad_xa: one warp per A node over its edge range [lower_bound(src, n),
+// lower_bound(src, n+1)) in ascending e (lanes own feature columns). grad_xb: edges grouped by a
+// stable sort of dst (at::sort stable), one warp per B node over its range in ascending e.
+#pragma once
+
+#include <mma.h>
+
+#include "reducer.cuh"
+
+namespace eswn_ops {
+namespace cuda {
+
+constexpr int kRTM = 128;          // A rows per tile
+constexpr int kRTN = 128;          // B columns per tile
+constexpr int kRTK = 32;           // K chunk
+constexpr int kRTKP = kRTK + 4;    // padded K stride of the A / B chunks (floats)
+constexpr int kRTCP = kRTN + 4;    // padded stride of the dot-product tile
+constexpr size_t kRadiusTcSmem =
+    (static_cast<size_t>(2 * kRTM * kRTKP) > static_cast<size_t>(kRTM * kRTCP)
+         ? static_cast<size_t>(2 * kRTM * kRTKP)
+         : static_cast<size_t>(kRTM * kRTCP)) *
+    sizeof(float);
+
+// meta (int64, 5 arrays of B+1): pa | pb | block offsets | slot offsets | column tiles per pair
+struct RadiusMeta {
+  const int64_t* pa;
+  const int64_t* pb;
+  const int64_t* blk;
+  const int64_t* slot;
+  const int64_t* tc;
+  int64_t B;
+};
+
+// Last b in [0, B) with off[b] <= v (off non-decreasing, off[0] <= v).
+__device__ __forceinline__ int64_t find_bucket(const int64_t* off, int64_t B, int64_t v) {
+  int64_t lo = 0, hi = B - 1;
+  while (lo < hi) {
+    const int64_t mid = (lo + hi + 1) >> 1;
+    if (off[mid] <= v)
+      lo = mid;
+    else
+      hi = mid - 1;
+  }
+  return lo;
+}
+
+// First i in [0, n) with a[i] >= v (n if none).
+__device__ __forceinline__ int64_t lower_bound_i64(const int64_t* a, int64_t n, int64_t v) {
+  int64_t lo = 0, hi = n;
+  while (lo < hi) {
+    const int64_t mid = lo + ((hi - lo) >> 1);
+    if (a[mid] < v)
+      lo = mid + 1;
+    else
+      hi = mid;
+  }
+  return lo;
+}
+
+// Canonical squared distance; all 32 lanes must call it together, all get the same value.
+template <typename T>
+__device__ __forceinline__ T warp_d2(const T* __restrict__ a, const T* __restrict__ b, int64_t D,
+                                     int lane) {
+  T acc = T(0);
+  for (int64_t d = lane; d < D; d += kWarpSize) {
+    const T t = a[d] - b[d];
+    acc = fma(t, t, acc);
+  }
+  return butterfly_sum(acc, 1);
+}
+
+__device__ __forceinline__ uint64_t key_bits(float v) {
+  return static_cast<uint64_t>(__float_as_uint(v));
+}
+__device__ __forceinline__ uint64_t key_bits(double v) {
+  return static_cast<uint64_t>(__double_as_longlong(v));
+}
+__device__ __forceinline__ void from_bits(uint64_t k, float& v) {
+  v = __uint_as_float(static_cast<unsigned>(k));
+}
+__device__ __forceinline__ void from_bits(uint64_t k, double& v) {
+  v = __longlong_as_double(static_cast<long long>(k));
+}
+
+template <typename T>
+__global__ void nonfinite_flag_kernel(const T* __restrict__ x, int64_t n,
+                                      int64_t* __restrict__ flag) {
+  bool bad = false;
+  const int64_t stride = static_cast<int64_t>(gridDim.x) * blockDim.x;
+  for (int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; i < n;
+       i += stride) {
+    const acc_t<T> v = static_cast<acc_t<T>>(x[i]);
+    if (!dev_isfinite(v)) bad = true;
+  }
+  if (bad) *flag = 1;  // every writer stores the same value
+}
+
+// Squared norms (float), one warp per row.
+__global__ void sqnorm_kernel(const float* __restrict__ x, int64_t N, int64_t D,
+                              float* __restrict__ out) {
+  const int lane = threadIdx.x & 31;
+  const int64_t wpb = blockDim.x >> 5;
+  for (int64_t n = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); n < N;
+       n += static_cast<int64_t>(gridDim.x) * wpb) {
+    float acc = 0.f;
+    for (int64_t d = lane; d < D; d += 32) acc = fmaf(x[n * D + d], x[n * D + d], acc);
+    acc = butterfly_sum(acc, 1);
+    if (lane == 0) out[n] = acc;
+  }
+}
+
+// Tensor-core tile kernel (float). FILL = false: count pass; true: fill pass.
+template <bool FILL>
+__global__ void __launch_bounds__(256)
+    radius_tc_kernel(const float* __restrict__ xa, const float* __restrict__ xb,
+                     const float* __restrict__ sqa, const float* __restrict__ sqb, RadiusMeta meta,
+                     int64_t D, float r2, float eps_tc, float eps_acc, bool vec4,
+                     int* __restrict__ slot_counts, const int* __restrict__ slot_prefix,
+                     const int64_t* __restrict__ hits, const int64_t* __restrict__ incl,
+                     int64_t k, int64_t* __restrict__ src, int64_t* __restrict__ dst,
+                     float* __restrict__ dist) {
+  using namespace nvcuda;
+  extern __shared__ __align__(128) unsigned char smem_raw[];
+  float* As = reinterpret_cast<float*>(smem_raw);
+  float* Bs = As + kRTM * kRTKP;
+  float* Cs = As;  // reused after the K loop
+
+  const int tid = threadIdx.x;
+  const int lane = tid & 31;
+  const int warp = tid >> 5;
+  const int64_t b = find_bucket(meta.blk, meta.B, static_cast<int64_t>(blockIdx.x));
+  const int64_t local = static_cast<int64_t>(blockIdx.x) - meta.blk[b];
+  const int64_t tcn = meta.tc[b];
+  const int64_t rt = local / tcn;
+  const int64_t ct = local - rt * tcn;
+  const int64_t a0 = meta.pa[b];
+  const int64_t na = meta.pa[b + 1] - a0;
+  const int64_t b0 = meta.pb[b];
+  const int64_t nbn = meta.pb[b + 1] - b0;
+  const int64_t row0 = rt * kRTM;
+  const int64_t col0 = ct * kRTN;
+
+  wmma::fragment<wmma::accumulator, 16, 16, 8, float> cf[2][4];
+#pragma unroll
+  for (int i = 0; i < 2; ++i)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) wmma::fill_fragment(cf[i][j], 0.f);
+  const int wm = warp >> 1;  // 0..3: rows wm*32
+  const int wn = warp & 1;   // 0..1: cols wn*64
+
+  for (int64_t k0 = 0; k0 < D; k0 += kRTK) {
+    __syncthreads();
+    if (vec4) {
+#pragma unroll
+      for (int j = 0; j < (kRTM * kRTK / 4) / 256; ++j) {
+        const int idx = tid + 256 * j;
+        const int i = idx / (kRTK / 4);
+        const int kq = idx - i * (kRTK / 4);
+        const int64_t kk = k0 + 4 * kq;
+        float4 va = make_float4(0.f, 0.f, 0.f, 0.f), vb = va;
+        if (row0 + i < na && kk < D)
+          va = *reinterpret_cast<const float4*>(xa + (a0 + row0 + i) * D + kk);
+        if (col0 + i < nbn && kk < D)
+          vb = *reinterpret_cast<const float4*>(xb + (b0 + col0 + i) * D + kk);
+        float* pa_s = As + i * kRTKP + 4 * kq;
+        float* pb_s = Bs + i * kRTKP + 4 * kq;
+        pa_s[0] = wmma::__float_to_tf32(va.x);
+        pa_s[1] = wmma::__float_to_tf32(va.y);
+        pa_s[2] = wmma::__float_to_tf32(va.z);
+        pa_s[3] = wmma::__float_to_tf32(va.w);
+        pb_s[0] = wmma::__float_to_tf32(vb.x);
+        pb_s[1] = wmma::__float_to_tf32(vb.y);
+        pb_s[2] = wmma::__float_to_tf32(vb.z);
+        pb_s[3] = wmma::__float_to_tf32(vb.w);
+      }
+    } else {
+      for (int j = 0; j < (kRTM * kRTK) / 256; ++j) {
+        const int idx = tid + 256 * j;
+        const int i = idx / kRTK;
+        const int kq = idx - i * kRTK;
+        const int64_t kk = k0 + kq;
+        float va = 0.f, vb = 0.f;
+        if (row0 + i < na && kk < D) va = xa[(a0 + row0 + i) * D + kk];
+        if (col0 + i < nbn && kk < D) vb = xb[(b0 + col0 + i) * D + kk];
+        As[i * kRTKP + kq] = wmma::__float_to_tf32(va);
+        Bs[i * kRTKP + kq] = wmma::__float_to_tf32(vb);
+      }
+    }
+    __syncthreads();
+#pragma unroll
+    for (int ks = 0; ks < kRTK / 8; ++ks) {
+      wmma::fragment<wmma::matrix_a, 16, 16, 8, wmma::precision::tf32, wmma::row_major> af[2];
+      wmma::fragment<wmma::matrix_b, 16, 16, 8, wmma::precision::tf32, wmma::col_major> bf[4];
+#pragma unroll
+      for (int i = 0; i < 2; ++i)
+        wmma::load_matrix_sync(af[i], As + (wm * 32 + i * 16) * kRTKP + ks * 8, kRTKP);
+#pragma unroll
+      for (int j = 0; j < 4; ++j)
+        wmma::load_matrix_sync(bf[j], Bs + (wn * 64 + j * 16) * kRTKP + ks * 8, kRTKP);
+#pragma unroll
+      for (int i = 0; i < 2; ++i)
+#pragma unroll
+        for (int j = 0; j < 4; ++j) wmma::mma_sync(cf[i][j], af[i], bf[j], cf[i][j]);
+    }
+  }
+  __syncthreads();
+#pragma unroll
+  for (int i = 0; i < 2; ++i)
+#pragma unroll
+    for (int j = 0; j < 4; ++j)
+      wmma::store_matrix_sync(Cs + (wm * 32 + i * 16) * kRTCP + wn * 64 + j * 16, cf[i][j], kRTCP,
+                              wmma::mem_row_major);
+  __syncthreads();
+
+  const int64_t slot0 = meta.slot[b];
+  for (int i = warp; i < kRTM; i += 8) {
+    const int64_t nl = row0 + i;
+    if (nl >= na) break;  // uniform; rows increase with i
+    const int64_t n = a0 + nl;
+    const int64_t slot = slot0 + nl * tcn + ct;
+    int64_t base = 0;
+    if (FILL) {
+      const int64_t h = hits[n];
+      if (k >= 0 && h > k) continue;  // written by the select kernel
+      base = incl[n] - h + slot_prefix[slot];
+    }
+    const float sa = sqa[n];
+    int count = 0;
+#pragma unroll 1
+    for (int q = 0; q < kRTN / 32; ++q) {
+      const int jl = q * 32 + lane;
+      const int64_t ml = col0 + jl;
+      const bool valid = ml < nbn;
+      int cls = 0;
+      if (valid) {
+        const float dot = Cs[i * kRTCP + jl];
+        const float sb = sqb[b0 + ml];
+        const float d2a = sa + sb - 2.f * dot;
+        const float marg = 2.f * (2.f * eps_tc * sqrtf(sa * sb) + eps_acc * (sa + sb + r2));
+        cls = d2a < r2 - marg ? 1 : (d2a > r2 + marg ? 0 : 2);
+      }
+      const bool need_w = valid && (FILL ? cls != 0 : cls == 2);
+      unsigned m = __ballot_sync(kFullMask, need_w);
+      if (m == 0 && !FILL) {
+        const unsigned hm = __ballot_sync(kFullMask, cls == 1);
+        count += __popc(hm);
+        continue;
+      }
+      float my_w = 0.f;
+      while (m) {
+        const int L = __ffs(m) - 1;
+        m &= m - 1;
+        const float w = warp_d2(xa + n * D, xb + (b0 + col0 + q * 32 + L) * D, D, lane);
+        if (lane == L) my_w = w;
+      }
+      const bool hit = valid && (cls == 1 || (cls == 2 && my_w <= r2));
+      const unsigned hm = __ballot_sync(kFullMask, hit);
+      if (FILL && hit) {
+        const int64_t pos = base + count + __popc(hm & ((1u << lane) - 1u));
+        src[pos] = n;
+        dst[pos] = b0 + ml;
+        dist[pos] = sqrtf(my_w);
+      }
+      count += __popc(hm);
+    }
+    if (!FILL && lane == 0) slot_counts[slot] = count;
+  }
+}
+
+// Exact scan kernel (used for double): one warp per A row, B nodes in order. Slots = rows.
+template <bool FILL, typename T>
+__global__ void radius_scan_kernel(const T* __restrict__ xa, const T* __restrict__ xb,
+                                   RadiusMeta meta, int64_t NA, int64_t D, T r2,
+                                   int* __restrict__ slot_counts,
+                                   const int64_t* __restrict__ hits,
+                                   const int64_t* __restrict__ incl, int64_t k,
+                                   int64_t* __restrict__ src, int64_t* __restrict__ dst,
+                                   T* __restrict__ dist) {
+  const int lane = threadIdx.x & 31;
+  const int64_t wpb = blockDim.x >> 5;
+  for (int64_t n = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); n < NA;
+       n += static_cast<int64_t>(gridDim.x) * wpb) {
+    const int64_t b = find_bucket(meta.pa, meta.B, n);
+    const int64_t b0 = meta.pb[b];
+    const int64_t b1 = meta.pb[b + 1];
+    int64_t pos = 0;
+    if (FILL) {
+      const int64_t h = hits[n];
+      if (k >= 0 && h > k) continue;
+      pos = incl[n] - h;
+    }
+    int cnt = 0;
+    for (int64_t m = b0; m < b1; ++m) {
+      const T w = warp_d2(xa + n * D, xb + m * D, D, lane);
+      if (w <= r2) {
+        if (FILL && lane == 0) {
+          src[pos] = n;
+          dst[pos] = m;
+          dist[pos] = dev_sqrt(w);
+        }
+        ++pos;
+        ++cnt;
+      }
+    }
+    if (!FILL && lane == 0) slot_counts[meta.slot[b] + (n - meta.pa[b])] = cnt;
+  }
+}
+
+// Per A row: hits, within-row slot offsets, kept count min(hits, k).
+__global__ void radius_row_kernel(const int* __restrict__ slot_counts,
+                                  int* __restrict__ slot_prefix, RadiusMeta meta, int64_t NA,
+                                  int64_t k, int64_t* __restrict__ hits,
+                                  int64_t* __restrict__ kept) {
+  const int64_t stride = static_cast<int64_t>(gridDim.x) * blockDim.x;
+  for (int64_t n = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; n < NA;
+       n += stride) {
+    const int64_t b = find_bucket(meta.pa, meta.B, n);
+    const int64_t tcn = meta.tc[b];
+    const int64_t base = meta.slot[b] + (n - meta.pa[b]) * tcn;
+    int64_t run = 0;
+    for (int64_t t = 0; t < tcn; ++t) {
+      slot_prefix[base + t] = static_cast<int>(run);
+      run += slot_counts[base + t];
+    }
+    hits[n] = run;
+    kept[n] = (k >= 0 && run > k) ? k : run;
+  }
+}
+
+// Block-wide helpers for the select kernel (blockDim.x a multiple of 32, <= 1024).
+__device__ __forceinline__ int64_t block_sum_i64(int64_t v, int64_t* sh) {
+  const int lane = threadIdx.x & 31;
+  const int warp = threadIdx.x >> 5;
+  const int nw = blockDim.x >> 5;
+  v = butterfly_sum(v, 1);
+  if (lane == 0) sh[warp] = v;
+  __syncthreads();
+  int64_t t = 0;
+  for (int w = 0; w < nw; ++w) t += sh[w];
+  __syncthreads();
+  return t;
+}
+
+// Exclusive rank of pred among the block's threads (thread order); total in *total.
+__device__ __forceinline__ int block_rank(bool pred, int* sh, int& total) {
+  const int lane = threadIdx.x & 31;
+  const int warp = threadIdx.x >> 5;
+  const int nw = blockDim.x >> 5;
+  const unsigned m = __ballot_sync(kFullMask, pred);
+  if (lane == 0) sh[warp] = __popc(m);
+  __syncthreads();
+  int before = 0, tot = 0;
+  for (int w = 0; w < nw; ++w) {
+    const int c = sh[w];
+    if (w < warp) before += c;
+    tot += c;
+  }
+  __syncthreads();
+  total = tot;
+  return before + __popc(m & ((1u << lane) - 1u));
+}
+
+template <typename T>
+__global__ void __launch_bounds__(256)
+    radius_select_kernel(const T* __restrict__ xa, const T* __restrict__ xb, RadiusMeta meta,
+                         int64_t NA, int64_t D, T r2, const int64_t* __restrict__ hits,
+                         const int64_t* __restrict__ incl, int64_t k,
+                         uint64_t* __restrict__ scratch, int64_t scratch_stride,
+                         int64_t* __restrict__ src, int64_t* __restrict__ dst,
+                         T* __restrict__ dist) {
+  __shared__ int64_t sh64[32];
+  __shared__ int sh32[32];
+  const int lane = threadIdx.x & 31;
+  const int warp = threadIdx.x >> 5;
+  const int nw = blockDim.x >> 5;
+  uint64_t* keys = scratch + static_cast<int64_t>(blockIdx.x) * scratch_stride;
+  const uint64_t kNone = ~uint64_t{0};
+  for (int64_t n = blockIdx.x; n < NA; n += gridDim.x) {
+    const int64_t h = hits[n];
+    if (!(h > k)) continue;  // uniform over the block
+    const int64_t b = find_bucket(meta.pa, meta.B, n);
+    const int64_t b0 = meta.pb[b];
+    int64_t nbn = meta.pb[b + 1] - b0;
+    if (nbn > scratch_stride) nbn = scratch_stride;  // never past the scratch row
+    for (int64_t ml = warp; ml < nbn; ml += nw) {
+      const T w = warp_d2(xa + n * D, xb + (b0 + ml) * D, D, lane);
+      if (lane == 0) keys[ml] = (w <= r2) ? key_bits(w) : kNone;
+    }
+    __syncthreads();
+    uint64_t lo = 0, hi = key_bits(r2);
+    while (lo < hi) {
+      const uint64_t mid = lo + ((hi - lo) >> 1);
+      int64_t c = 0;
+      for (int64_t j = threadIdx.x; j < nbn; j += blockDim.x) c += keys[j] <= mid ? 1 : 0;
+      c = block_sum_i64(c, sh64);
+      if (c >= k)
+        hi = mid;
+      else
+        lo = mid + 1;
+    }
+    const uint64_t thr = lo;
+    int64_t less = 0;
+    for (int64_t j = threadIdx.x; j < nbn; j += blockDim.x) less += keys[j] < thr ? 1 : 0;
+    less = block_sum_i64(less, sh64);
+    const int64_t need = k - less;
+    const int64_t out0 = incl[n] - k;
+    int64_t run_eq = 0, run_out = 0;
+    for (int64_t j0 = 0; j0 < nbn; j0 += blockDim.x) {
+      const int64_t j = j0 + threadIdx.x;
+      const uint64_t key = j < nbn ? keys[j] : kNone;
+      const bool lt = key < thr;
+      const bool eq = key == thr && key != kNone;
+      int tot_eq, tot_keep;
+      const int r_eq = block_rank(eq, sh32, tot_eq);
+      const bool keep = lt || (eq && run_eq + r_eq < need);
+      const int r_keep = block_rank(keep, sh32, tot_keep);
+      if (keep) {
+        const int64_t pos = out0 + run_out + r_keep;
+        T w;
+        from_bits(key, w);
+        src[pos] = n;
+        dst[pos] = b0 + j;
+        dist[pos] = dev_sqrt(w);
+      }
+      run_eq += tot_eq;
+      run_out += tot_keep;
+    }
+    __syncthreads();  // keys are rewritten for the next row
+  }
+}
+
+template <typename scalar_t>
+__global__ void radius_backward_xa_kernel(const scalar_t* __restrict__ g,
+                                          const scalar_t* __restrict__ xa,
+                                          const scalar_t* __restrict__ xb,
+                                          const int64_t* __restrict__ src,
+                                          const int64_t* __restrict__ dst,
+                                          const scalar_t* __restrict__ dist,
+                                          scalar_t* __restrict__ gxa, int64_t NA, int64_t NB,
+                                          int64_t E, int64_t D) {
+  using acc = acc_t<scalar_t>;
+  const int lane = threadIdx.x & 31;
+  const int64_t wpb = blockDim.x >> 5;
+  for (int64_t n = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); n < NA;
+       n += static_cast<int64_t>(gridDim.x) * wpb) {
+    const int64_t lo = lower_bound_i64(src, E, n);
+    const int64_t hi = lower_bound_i64(src, E, n + 1);
+    for (int64_t d0 = 0; d0 < D; d0 += 32) {
+      const int64_t d = d0 + lane;
+      const acc xv = d < D ? static_cast<acc>(xa[n * D + d]) : acc(0);
+      acc sum = acc(0);
+      for (int64_t e = lo; e < hi; ++e) {
+        const int64_t m = dst[e];
+        const acc de = static_cast<acc>(dist[e]);
+        if (m < 0 || m >= NB || de == acc(0)) continue;
+        const acc coef = static_cast<acc>(g[e]) / de;
+        if (d < D) sum += coef * (xv - static_cast<acc>(xb[m * D + d]));
+      }
+      if (d < D) gxa[n * D + d] = static_cast<scalar_t>(sum);
+    }
+  }
+}
+
+template <typename scalar_t>
+__global__ void radius_backward_xb_kernel(const scalar_t* __restrict__ g,
+                                          const scalar_t* __restrict__ xa,
+                                          const scalar_t* __restrict__ xb,
+                                          const int64_t* __restrict__ src,
+                                          const int64_t* __restrict__ sorted_dst,
+                                          const int64_t* __restrict__ order,
+                                          const scalar_t* __restrict__ dist,
+                                          scalar_t* __restrict__ gxb, int64_t NA, int64_t NB,
+                                          int64_t E, int64_t D) {
+  using acc = acc_t<scalar_t>;
+  const int lane = threadIdx.x & 31;
+  const int64_t wpb = blockDim.x >> 5;
+  for (int64_t m = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); m < NB;
+       m += static_cast<int64_t>(gridDim.x) * wpb) {
+    const int64_t lo = lower_bound_i64(sorted_dst, E, m);
+    const int64_t hi = lower_bound_i64(sorted_dst, E, m + 1);
+    for (int64_t d0 = 0; d0 < D; d0 += 32) {
+      const int64_t d = d0 + lane;
+      const acc xv = d < D ? static_cast<acc>(xb[m * D + d]) : acc(0);
+      acc sum = acc(0);
+      for (int64_t i = lo; i < hi; ++i) {
+        const int64_t e = order[i];
+        if (e < 0 || e >= E) continue;
+        const int64_t n = src[e];
+        const acc de = static_cast<acc>(dist[e]);
+        if (n < 0 || n >= NA || de == acc(0)) continue;
+        const acc coef = static_cast<acc>(g[e]) / de;
+        if (d < D) sum += coef * (static_cast<acc>(xa[n * D + d]) - xv);
+      }
+      if (d < D) gxb[m * D + d] = static_cast<scalar_t>(-sum);
+    }
+  }
+}
+
+}  // namespace cuda
+}  // namespace eswn_ops

@@ -1,0 +1,141 @@
+"""Loading the compiled library and choosing a backend for each call.
+
+Backends:
+  "compiled"  the C++ kernels of eswn_ops._C (CPU, and CUDA when built with CUDA);
+              "cpu" and "cuda" are accepted as aliases.
+  "triton"    the Triton kernels of eswn_ops.triton (CUDA tensors; CPU tensors only under
+              TRITON_INTERPRET=1, for testing).
+  "reference" the pure-PyTorch reference (eswn_ops.reference).
+  "auto"      (default) CPU tensors: compiled, else reference. CUDA tensors: the faster of
+              compiled and Triton for that op as measured (DEFAULT_CUDA_BACKEND, from
+              benchmarks/RESULTS.md), falling back to Triton when the CUDA kernels were not
+              built, then to the reference.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+import warnings
+
+import torch
+
+_BACKENDS = ("auto", "compiled", "triton", "reference")
+_ALIASES = {"cpu": "compiled", "cuda": "compiled", "c++": "compiled"}
+
+OPS = ("radius_edges", "segment_max", "linear_segment_max", "segment_mean_gather",
+       "segment_softmax")
+
+# Measured on the GPU suite (benchmarks/RESULTS.md): which backend is faster per op on CUDA.
+DEFAULT_CUDA_BACKEND = {op: "compiled" for op in OPS}
+
+_state = threading.local()
+_global_backend = "auto"
+
+LIB_LOADED = False
+LIB_ERROR: str | None = None
+try:
+    from eswn_ops import _C  # noqa: F401  (loading registers torch.ops.eswn_ops.*)
+
+    LIB_LOADED = True
+except Exception as exc:  # pragma: no cover - exercised only without a build
+    LIB_ERROR = f"{type(exc).__name__}: {exc}"
+    if os.environ.get("ESWN_OPS_QUIET", "0") != "1":
+        warnings.warn(
+            "eswn_ops: the compiled library eswn_ops._C could not be loaded "
+            f"({LIB_ERROR}); falling back to the slow pure-PyTorch reference. Build it with "
+            "`pip install --no-build-isolation -e .` from the source tree (needs a C++ "
+            "compiler; set FORCE_CUDA=1 to build the CUDA kernels without a visible GPU).",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+
+
+def _has_kernel(op: str, key: str) -> bool:
+    if not LIB_LOADED:
+        return False
+    try:
+        return torch._C._dispatch_has_kernel_for_dispatch_key(f"eswn_ops::{op}", key)
+    except RuntimeError:
+        return False
+
+
+def compiled_has_cpu() -> bool:
+    return _has_kernel("segment_max", "CPU")
+
+
+def compiled_has_cuda() -> bool:
+    return _has_kernel("segment_max", "CUDA")
+
+
+def triton_available() -> bool:
+    try:
+        from eswn_ops import triton as _t
+    except Exception:
+        return False
+    return bool(getattr(_t, "AVAILABLE", False))
+
+
+def _normalise(name: str) -> str:
+    if not isinstance(name, str):
+        raise TypeError(f"backend must be a string, got {type(name).__name__}")
+    name = _ALIASES.get(name.lower(), name.lower())
+    if name not in _BACKENDS:
+        raise ValueError(f"backend must be one of {_BACKENDS + tuple(_ALIASES)}, got {name!r}")
+    return name
+
+
+def set_backend(name: str) -> None:
+    """Choose the backend for every later call (all threads): see the module docstring."""
+    global _global_backend
+    _global_backend = _normalise(name)
+
+
+def get_backend() -> str:
+    return getattr(_state, "backend", None) or _global_backend
+
+
+@contextlib.contextmanager
+def backend(name: str):
+    """Context manager: use ``name`` for the calls made inside the block (this thread)."""
+    prev = getattr(_state, "backend", None)
+    _state.backend = _normalise(name)
+    try:
+        yield
+    finally:
+        _state.backend = prev
+
+
+def resolve(op: str, device: torch.device) -> str:
+    """The concrete backend ("compiled", "triton" or "reference") for ``op`` on ``device``."""
+    want = get_backend()
+    is_cuda = device.type == "cuda"
+    if want == "reference":
+        return "reference"
+    if want == "compiled":
+        ok = compiled_has_cuda() if is_cuda else compiled_has_cpu()
+        if not ok:
+            raise RuntimeError(
+                f"backend 'compiled' requested for {op} on {device}, but eswn_ops._C has no "
+                f"{'CUDA' if is_cuda else 'CPU'} kernels ({LIB_ERROR or 'built without them'})"
+            )
+        return "compiled"
+    if want == "triton":
+        if not triton_available():
+            raise RuntimeError(f"backend 'triton' requested for {op}, but triton is not importable")
+        if not is_cuda and os.environ.get("TRITON_INTERPRET", "0") != "1":
+            raise RuntimeError(
+                f"backend 'triton' on {device} tensors needs TRITON_INTERPRET=1 (testing only)"
+            )
+        return "triton"
+    # auto
+    if is_cuda:
+        pref = DEFAULT_CUDA_BACKEND.get(op, "compiled")
+        if pref == "triton" and triton_available():
+            return "triton"
+        if compiled_has_cuda():
+            return "compiled"
+        if triton_available():
+            return "triton"
+        return "reference"
+    return "compiled" if compiled_has_cpu() else "reference"

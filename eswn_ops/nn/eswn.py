@@ -1,0 +1,214 @@
+"""ESWN, the Edge-Selective WeaveNet matcher (DESIGN.md section 3), over an EdgeSet."""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from eswn_ops import _validate as V
+from eswn_ops.edge_set import EdgeSet, pad_to_flat
+from eswn_ops.nn.functional import EswnOps, Stream, TorchOps, batch_norm, cross, recompute
+from eswn_ops.nn.functional import weave_stream
+from eswn_ops.reference import edge_distance
+
+
+class WeaveLayer(nn.Module):
+    """Parameters of one feature-weaving layer: phi1, phi2 shared by both streams, one
+    BatchNorm per stream, one PReLU parameter. Shared by ESWN and DenseWeaveNet, so their
+    state dicts match one to one."""
+
+    def __init__(self, cin: int, cmid: int, cout: int):
+        super().__init__()
+        self.phi1 = nn.Linear(cin, cmid)
+        self.phi2 = nn.Linear(cin + cmid, cout)
+        self.bn_a = nn.BatchNorm1d(cout)
+        self.bn_b = nn.BatchNorm1d(cout)
+        self.act = nn.PReLU()
+
+    def tensors(self):
+        return (self.phi1.weight, self.phi1.bias, self.phi2.weight, self.phi2.bias,
+                self.bn_a.weight, self.bn_a.bias, self.bn_b.weight, self.bn_b.bias,
+                self.act.weight)
+
+
+class OutputLayer(nn.Module):
+    """Linear Cout -> 1 without bias (shared by the streams, as the weaving weights are), then
+    one BatchNorm(1) per stream, no activation."""
+
+    def __init__(self, cout: int):
+        super().__init__()
+        self.linear = nn.Linear(cout, 1, bias=False)
+        self.bn_a = nn.BatchNorm1d(1)
+        self.bn_b = nn.BatchNorm1d(1)
+
+
+class MatchResult(NamedTuple):
+    scores: Tensor  # (E,) P[e] = (sA[e] + sB[e]) / 2
+    edges: EdgeSet
+
+
+def split_features(f: Tensor, split: Optional[int], normalize: bool) -> Tuple[Tensor, Tensor]:
+    """f = [f_dis | f_pt] with the last ``split`` channels the point part. Without splitting
+    the whole feature plays both parts."""
+    if split is None:
+        dis, pt = f, f
+    else:
+        dis, pt = f[:, : f.shape[1] - split], f[:, f.shape[1] - split:]
+    if normalize:
+        dis = F.normalize(dis, dim=1)
+    return dis, pt
+
+
+class ESWN(nn.Module):
+    """Edge-Selective WeaveNet matcher.
+
+    Args:
+        in_channels: C of the input features fa (NA, C), fb (NB, C).
+        split: D_s, the point-part channels (the rest is the distance part); None turns
+            feature splitting off (the whole features are both parts).
+        layers: L feature-weaving layers. channels: their edge feature width.
+        radius: r of the edge selection on the distance parts; None keeps every pair.
+        cross: "mean" (DESIGN.md, default: zA' = cat(gA, mean of gB over each B-node's edges)),
+            "mean_src" (the paper's equation: mean over the A-node's edges) or "transpose"
+            (the original WeaveNet; exact since E^A = E^B).
+        normalize: L2-normalise the distance part before measuring distances.
+        max_neighbors / max_edges: passed to radius_edges.
+        memory_efficient: save only each layer's inputs and recompute the layer in backward.
+        impl: "eswn" (the package's ops) or "torch" (plain torch composition, the baseline).
+    """
+
+    def __init__(self, in_channels: int, split: Optional[int] = 16, layers: int = 10,
+                 channels: int = 16, radius: Optional[float] = 0.5, cross: str = "mean",
+                 normalize: bool = True, max_neighbors: Optional[int] = None,
+                 max_edges: Optional[int] = None, memory_efficient: bool = True,
+                 impl: str = "eswn"):
+        super().__init__()
+        if split is not None and not (0 < split < in_channels):
+            raise ValueError(f"split must be in (0, in_channels={in_channels}) or None, "
+                             f"got {split}")
+        if layers < 1:
+            raise ValueError(f"layers must be >= 1, got {layers}")
+        if cross not in ("mean", "mean_src", "transpose"):
+            raise ValueError(f"cross must be 'mean', 'mean_src' or 'transpose', got {cross!r}")
+        if impl not in ("eswn", "torch"):
+            raise ValueError(f"impl must be 'eswn' or 'torch', got {impl!r}")
+        if radius is not None:
+            V.radius(radius)
+        self.in_channels = in_channels
+        self.split = split
+        self.radius = radius
+        self.cross = cross
+        self.normalize = normalize
+        self.max_neighbors = max_neighbors
+        self.max_edges = max_edges
+        self.memory_efficient = memory_efficient
+        self.impl = impl
+        pt = in_channels if split is None else split
+        cin = 2 * pt + 1
+        mods = []
+        for _ in range(layers):
+            mods.append(WeaveLayer(cin, channels, channels))
+            cin = 2 * channels
+        self.layers = nn.ModuleList(mods)
+        self.out = OutputLayer(channels)
+
+    # ------------------------------------------------------------------ edges
+    def select_edges(self, fa: Tensor, fb: Tensor, ptr_a: Tensor, ptr_b: Tensor,
+                     extra_edges: Optional[Tuple[Tensor, Tensor]] = None):
+        """(EdgeSet, dist, fa_pt, fb_pt): the radius edges on the distance parts (plus the
+        given extra pairs), with differentiable distances."""
+        fa_dis, fa_pt = split_features(fa, self.split, self.normalize)
+        fb_dis, fb_pt = split_features(fb, self.split, self.normalize)
+        r = math.inf if self.radius is None else self.radius
+        es = EdgeSet.from_radius(fa_dis, fb_dis, ptr_a, ptr_b, r, self.max_neighbors,
+                                 self.max_edges)
+        dist = es.dist
+        if extra_edges is not None:
+            es = es.union(*extra_edges)
+            dist = edge_distance(fa_dis, fb_dis, es.src, es.dst)
+        return es, dist, fa_pt, fb_pt
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, fa: Tensor, fb: Tensor, ptr_a: Optional[Tensor] = None,
+                ptr_b: Optional[Tensor] = None,
+                extra_edges: Optional[Tuple[Tensor, Tensor]] = None) -> MatchResult:
+        """Score the selected edges.
+
+        ``fa`` (NA, C) and ``fb`` (NB, C) with ``ptr_a``/``ptr_b``, or padded (B, N, C) and
+        (B, M, C) (then ptr_a/ptr_b, if given, are per-pair lengths). ``extra_edges=(src, dst)``
+        adds the given pairs to the edge set (e.g. the ground truth while training).
+        Returns ``MatchResult(scores, edges)``.
+        """
+        V.features(fa, "fa", (2, 3))
+        V.features(fb, "fb", (2, 3))
+        if fa.dim() == 3 or fb.dim() == 3:
+            if fa.dim() != 3 or fb.dim() != 3 or fa.shape[0] != fb.shape[0]:
+                raise ValueError("padded input needs fa (B, N, C) and fb (B, M, C) with the same B")
+            fa, ptr_a = pad_to_flat(fa, ptr_a)
+            fb, ptr_b = pad_to_flat(fb, ptr_b)
+        elif ptr_a is None or ptr_b is None:
+            raise ValueError("ptr_a and ptr_b are required with flat (N, C) features")
+        for f, n in ((fa, "fa"), (fb, "fb")):
+            if f.shape[1] != self.in_channels:
+                raise ValueError(f"{n} must have in_channels = {self.in_channels} channels, "
+                                 f"got {f.shape[1]}")
+        es, dist, fa_pt, fb_pt = self.select_edges(fa, fb, ptr_a, ptr_b, extra_edges)
+        return MatchResult(self.score_edges(es, dist, fa_pt, fb_pt), es)
+
+    def score_edges(self, es: EdgeSet, dist: Tensor, fa_pt: Tensor, fb_pt: Tensor) -> Tensor:
+        """The weaving layers and the output layer on a given edge set."""
+        if es.num_edges == 0:
+            return dist.new_zeros(0) + 0 * (fa_pt.sum() + fb_pt.sum())
+        ops = EswnOps if self.impl == "eswn" else TorchOps
+        num_a, num_b = es.num_a, es.num_b
+        mode = self.cross
+        idx = (es.src, es.dst, es.row_ptr, es.col_ptr, es.col_perm)
+
+        def streams(src, dst, row_ptr, col_ptr, col_perm):
+            return (Stream(row_ptr, None, src, num_a), Stream(col_ptr, col_perm, dst, num_b))
+
+        def run_layer(layer, zA, zB, sa, sb, p, update_stats):
+            w1, b1, w2, b2, bnaw, bnab, bnbw, bnbb, pw = p
+            gA = weave_stream(zA, sa, w1, b1, w2, b2, layer.bn_a, bnaw, bnab, pw, ops,
+                              update_stats)
+            gB = weave_stream(zB, sb, w1, b1, w2, b2, layer.bn_b, bnbw, bnbb, pw, ops,
+                              update_stats)
+            return gA, gB
+
+        def first(fa_pt, fb_pt, dist, src, dst, row_ptr, col_ptr, col_perm, *p,
+                  update_stats, layer):
+            sa, sb = streams(src, dst, row_ptr, col_ptr, col_perm)
+            a, b, d = fa_pt.index_select(0, src), fb_pt.index_select(0, dst), dist[:, None]
+            zA = torch.cat([a, d, b], 1)
+            zB = torch.cat([b, d, a], 1)
+            return run_layer(layer, zA, zB, sa, sb, p, update_stats)
+
+        def later(gA, gB, src, dst, row_ptr, col_ptr, col_perm, *p, update_stats, layer):
+            sa, sb = streams(src, dst, row_ptr, col_ptr, col_perm)
+            zA, zB = cross(gA, gB, sa, sb, mode, ops)
+            return run_layer(layer, zA, zB, sa, sb, p, update_stats)
+
+        state = (fa_pt, fb_pt, dist)
+        for i, layer in enumerate(self.layers):
+            body = first if i == 0 else later
+            fn = _bind(body, layer)
+            args = (*state, *idx, *layer.tensors())
+            if self.memory_efficient:
+                state = recompute(fn, *args)
+            else:
+                state = fn(*args, update_stats=True)
+        gA, gB = state
+        o = self.out
+        sA = batch_norm(o.linear(gA), o.bn_a, o.bn_a.weight, o.bn_a.bias, True)
+        sB = batch_norm(o.linear(gB), o.bn_b, o.bn_b.weight, o.bn_b.bias, True)
+        return ((sA + sB) * 0.5)[:, 0]
+
+
+def _bind(body, layer):
+    def fn(*args, update_stats):
+        return body(*args, update_stats=update_stats, layer=layer)
+
+    return fn
