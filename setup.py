@@ -30,7 +30,7 @@ def _extension():
     sources = [rel(p) for p in ["csrc/registration.cpp", "csrc/python_module.cpp"]]
     sources += sorted(rel(p) for p in glob.glob(os.path.join(ROOT, "csrc", "cpu", "*.cpp")))
     include_dirs = [os.path.join(ROOT, "csrc", "include"), os.path.join(ROOT, "csrc")]
-    cxx = ["-O3", "-std=c++17"]
+    cxx = ["-O3"]  # the C++ standard is torch's choice (C++17 up to 2.13, C++20 from 2.14)
     link = []
     if torch.backends.openmp.is_available():
         # at::parallel_for expands to an OpenMP region in the header; without -fopenmp it
@@ -44,7 +44,7 @@ def _extension():
         )
     os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "9.0")
     sources += sorted(rel(p) for p in glob.glob(os.path.join(ROOT, "csrc", "cuda", "*.cu")))
-    nvcc = ["-O3", "-std=c++17", "--expt-relaxed-constexpr", "-lineinfo"]
+    nvcc = ["-O3", "--expt-relaxed-constexpr", "-lineinfo"]
     return CUDAExtension(
         "eswn_ops._C", sources, include_dirs=include_dirs,
         define_macros=[("ESWN_WITH_CUDA", "1")],

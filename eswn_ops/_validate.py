@@ -19,25 +19,40 @@ import torch
 from torch import Tensor
 
 _INDEX_DTYPES = (torch.int32, torch.int64)
-_tls = threading.local()
+
+
+class _Local(threading.local):
+    trusted = 0  # a class default: no getattr(..., default) (a caught AttributeError breaks
+    # torch.compile's tracing of higher-order ops such as activation checkpointing)
+
+
+_tls = _Local()
+
+
+def _compiling() -> bool:
+    try:
+        return torch.compiler.is_compiling()
+    except AttributeError:  # pragma: no cover
+        return False
 
 
 def value_checks_enabled() -> bool:
-    if getattr(_tls, "trusted", 0) > 0:
+    # is_compiling first: under torch.compile nothing below may read tensor data on the host
+    # (a .item()/bool() is a graph break), and the thread-local need not be consulted.
+    if _compiling():
         return False
-    try:
-        if torch.compiler.is_compiling():
-            return False
-    except AttributeError:  # pragma: no cover
-        pass
-    return True
+    return _tls.trusted <= 0
 
 
 @contextlib.contextmanager
 def trusted_indices():
     """Skip the O(S)/O(E) value checks of ptr/perm inside the block (they were validated
-    once already, e.g. by EdgeSet). Shape, dtype and device checks still run."""
-    _tls.trusted = getattr(_tls, "trusted", 0) + 1
+    once already, e.g. by EdgeSet). Shape, dtype and device checks still run. Under
+    torch.compile value checks are off anyway, and the block changes nothing."""
+    if _compiling():
+        yield
+        return
+    _tls.trusted += 1
     try:
         yield
     finally:
@@ -140,6 +155,17 @@ def optional_count(v, name: str) -> int:
 
 
 def finite(x: Tensor, name: str) -> None:
+    """Non-finite features are an error. Eager: ValueError here (always; on CUDA this is a
+    host sync, skipped inside trusted_indices). Under torch.compile no host read is allowed:
+    on CPU the check is traced as an assertion op (torch._assert_async, which raises
+    RuntimeError synchronously on CPU) so that even the reference backend keeps it; on CUDA a
+    device-side assert would poison the context, so it is left to the compiled kernels, which
+    check and raise ValueError themselves."""
+    if _compiling():
+        if not x.is_cuda:
+            torch._assert_async(torch.isfinite(x).all(),
+                                f"{name} contains non-finite values (NaN or Inf)")
+        return
     if not value_checks_enabled() and x.is_cuda:
         return
     if x.numel() and not bool(torch.isfinite(x).all()):

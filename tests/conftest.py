@@ -6,6 +6,15 @@ import torch
 
 sys.path.insert(0, os.path.dirname(__file__))
 os.environ.setdefault("ESWN_OPS_QUIET", "0")
+# Without a GPU the Triton kernels are tested on CPU tensors by Triton's interpreter; it must be
+# switched on before triton is first imported.
+try:
+    import torch as _t
+
+    if not _t.cuda.is_available():
+        os.environ.setdefault("TRITON_INTERPRET", "1")
+except ImportError:  # pragma: no cover
+    pass
 
 import eswn_ops  # noqa: E402
 

@@ -196,6 +196,8 @@ def test_gradients_match_reference(device, backend):
         return torch.randn(o.shape, generator=gen, dtype=torch.float64).to(o.device)
 
     for sid, x, ptr, perm in segment_samples(dtype=torch.float64, channels=(4,)):
+        if x.shape[0] == 0:
+            continue  # nothing to differentiate
         w = torch.randn(6, 4, generator=gen, dtype=torch.float64)
         b = torch.randn(6, generator=gen, dtype=torch.float64)
         cases = [

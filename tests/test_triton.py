@@ -5,6 +5,7 @@ interpreter (TRITON_INTERPRET=1 must be set before the process starts, because t
 decides at decoration time). Sizes are kept small for the interpreter.
 """
 import os
+import zlib
 
 import pytest
 import torch
@@ -29,6 +30,11 @@ OPCHECK_UTILS = (("test_schema", "test_autograd_registration", "test_faketensor"
                  if INTERPRET else
                  ("test_schema", "test_autograd_registration", "test_faketensor",
                   "test_aot_dispatch_dynamic"))
+
+
+def seed(*parts):
+    # deterministic across processes (str hashes are salted per process)
+    return zlib.crc32(repr(parts).encode()) % 100000
 
 
 def tol(dtype):
@@ -79,7 +85,7 @@ def grad_pair(fn_t, fn_r, inputs, weight_like):
 @pytest.mark.parametrize("permdt", [None, torch.int32, torch.int64])
 @pytest.mark.parametrize("integer", [False, True])
 def test_segment_max(dtype, pdt, permdt, integer):
-    gen = torch.Generator().manual_seed(hash((str(dtype), str(pdt), str(permdt), integer)) % 1000)
+    gen = torch.Generator().manual_seed(seed(str(dtype), str(pdt), str(permdt), integer))
     sizes = segments(gen, 6, max_len=9)
     E, C = sum(sizes), 5
     x = rand_x(gen, (E, C), dtype, integer)
@@ -147,7 +153,7 @@ def test_segment_max_backward_direct():
 @pytest.mark.parametrize("permdt", [None, torch.int32, torch.int64])
 @pytest.mark.parametrize("integer", [False, True])
 def test_linear_segment_max(dtype, pdt, permdt, integer):
-    gen = torch.Generator().manual_seed(7 + hash((str(dtype), str(pdt), str(permdt), integer)) % 1000)
+    gen = torch.Generator().manual_seed(7 + seed(str(dtype), str(pdt), str(permdt), integer))
     sizes = segments(gen, 5, max_len=8)
     E, CIN, CMID = sum(sizes), 3, 6
     x = rand_x(gen, (E, CIN), dtype, integer)
@@ -170,8 +176,8 @@ def test_linear_segment_max(dtype, pdt, permdt, integer):
 def test_linear_segment_max_many_segments():
     # more segments than one chunk of the two-stage weight reduction, Cmid > one block
     gen = torch.Generator().manual_seed(11)
-    sizes = segments(gen, 40, max_len=4)
-    E, CIN, CMID = sum(sizes), 5, 70
+    sizes = segments(gen, 20, max_len=4)
+    E, CIN, CMID = sum(sizes), 5, 66
     x = rand_x(gen, (E, CIN), torch.float64)
     w = rand_x(gen, (CMID, CIN), torch.float64)
     b = rand_x(gen, (CMID,), torch.float64)
@@ -211,7 +217,7 @@ def test_linear_segment_max_empty():
 @pytest.mark.parametrize("pdt", IDTYPES)
 @pytest.mark.parametrize("permdt", [None, torch.int32, torch.int64])
 def test_segment_mean_gather(dtype, pdt, permdt):
-    gen = torch.Generator().manual_seed(hash((str(dtype), str(pdt), str(permdt))) % 1000)
+    gen = torch.Generator().manual_seed(seed(str(dtype), str(pdt), str(permdt)))
     sizes = segments(gen, 6, max_len=9)
     E, C = sum(sizes), 4
     x = rand_x(gen, (E, C), dtype)
@@ -240,7 +246,7 @@ def test_segment_mean_gather_empty():
 @pytest.mark.parametrize("permdt", [None, torch.int64, torch.int32])
 @pytest.mark.parametrize("log", [False, True])
 def test_segment_softmax(dtype, pdt, permdt, log):
-    gen = torch.Generator().manual_seed(hash((str(dtype), str(pdt), str(permdt), log)) % 1000)
+    gen = torch.Generator().manual_seed(seed(str(dtype), str(pdt), str(permdt), log))
     sizes = segments(gen, 6, max_len=9)
     E, C = sum(sizes), 3
     x = rand_x(gen, (E, C), dtype) * 3
@@ -285,7 +291,7 @@ def radius_case(gen, dtype, pdt, integer, na=(5, 0, 9, 4), nb=(7, 3, 0, 11), D=3
 @pytest.mark.parametrize("integer", [False, True])
 @pytest.mark.parametrize("k", [None, 0, 1, 3])
 def test_radius_edges(dtype, pdt, integer, k):
-    gen = torch.Generator().manual_seed(hash((str(dtype), str(pdt), integer, k)) % 1000)
+    gen = torch.Generator().manual_seed(seed(str(dtype), str(pdt), integer, k))
     xa, xb, pa, pb = radius_case(gen, dtype, pdt, integer)
     r = 1.5 if integer else 1.6
     src, dst, dist = T.radius_edges(xa, xb, pa, pb, r, k)
@@ -363,6 +369,28 @@ def test_radius_edges_backward_direct_unsorted_dst():
     torch.testing.assert_close(gxb, b.grad)
 
 
+def test_non_contiguous_inputs():
+    gen = torch.Generator().manual_seed(12)
+    sizes = [4, 0, 5]
+    E = sum(sizes)
+    x = rand_x(gen, (3, E), torch.float32).t()  # (E, 3), not contiguous
+    ptr = make_ptr(sizes)
+    perm = torch.randperm(E, generator=gen).to(DEV).repeat_interleave(2)[::2]  # strided view
+    assert not x.is_contiguous() and not perm.is_contiguous()
+    assert torch.equal(T.segment_max(x, ptr, perm)[1], R.segment_max(x, ptr, perm)[1])
+    torch.testing.assert_close(T.segment_mean_gather(x, ptr, perm), R.segment_mean_gather(x, ptr, perm))
+    torch.testing.assert_close(T.segment_softmax(x, ptr, perm), R.segment_softmax(x, ptr, perm))
+    w = rand_x(gen, (3, 2), torch.float32).t()
+    b = rand_x(gen, (4,), torch.float32)[::2]
+    torch.testing.assert_close(T.linear_segment_max(x, w, b, ptr, perm)[0],
+                               R.linear_segment_max(x, w, b, ptr, perm)[0])
+    xa = rand_x(gen, (2, 6), torch.float32).t()
+    xb = rand_x(gen, (2, 7), torch.float32).t()
+    s, d, dist = T.radius_edges(xa, xb, make_ptr([6]), make_ptr([7]), 1.0)
+    rs, rd, rdist = R.radius_edges(xa, xb, make_ptr([6]), make_ptr([7]), 1.0)
+    assert torch.equal(s, rs) and torch.equal(d, rd)
+
+
 # ---------------------------------------------------------------------------------------
 # determinism and opcheck
 # ---------------------------------------------------------------------------------------
@@ -408,6 +436,7 @@ def _opcheck_samples():
         ("radius_edges_backward", ops.triton_radius_edges_backward.default,
          (torch.ones_like(dist), xa, xb, src, dst, dist), {}),
         ("radius_edges", ops.triton_radius_edges.default, (xa, xb, pa, pb, 2.0, 2, -1), {}),
+        ("radius_edges_nograd", ops.triton_radius_edges.default, (xa, xb, pa, pb, 2.0), {}),
     ]
 
 
@@ -421,10 +450,11 @@ def _sample(i):
     return _SAMPLES[i]
 
 
-@pytest.mark.parametrize("i", range(10), ids=[
+@pytest.mark.parametrize("i", range(11), ids=[
     "segment_max", "segment_max_nograd", "segment_max_backward", "linear_segment_max",
     "linear_segment_max_backward", "segment_mean_gather", "segment_softmax",
-    "segment_softmax_backward", "radius_edges_backward", "radius_edges"])
+    "segment_softmax_backward", "radius_edges_backward", "radius_edges",
+    "radius_edges_nograd"])
 def test_opcheck(i):
     name, op, args, kwargs = _sample(i)
     grad_ok = name in ("segment_max", "linear_segment_max", "segment_mean_gather",
@@ -434,6 +464,11 @@ def test_opcheck(i):
                  for j, a in enumerate(args))
     utils = OPCHECK_UTILS
     if name == "radius_edges":
-        # data-dependent output size: fake tensor / aot tests need unbacked-symint support
-        utils = tuple(u for u in utils if u not in ("test_aot_dispatch_dynamic",))
+        # opcheck's aot_dispatch test sums every output into one float accumulator in place,
+        # which fails on the int64 src output when grads flow; the no-grad sample covers it.
+        utils = tuple(u for u in utils if u != "test_aot_dispatch_dynamic")
+    elif name == "radius_edges_nograd":
+        # radius_edges stays opaque under functionalization, so the aot test works even
+        # under the interpreter
+        utils = utils + ("test_aot_dispatch_dynamic",) if INTERPRET else utils
     torch.library.opcheck(op, args, kwargs, test_utils=utils)

@@ -2,29 +2,35 @@
 //
 // Forward design
 // --------------
-// * The A-nodes of every pair are cut into chunks of kChunkRows rows (never spanning two pairs).
-//   Threads take chunks from a shared counter (dynamic load balancing); a chunk's result depends
-//   only on the chunk, so the output is independent of the thread count and of the schedule.
-// * A chunk walks its pair's B points in tiles of `tile` points. Each tile is transposed once
-//   into a thread-local (D, tile) buffer, then reused by every row of the chunk: four A rows at a
-//   time, squared distances to all points of the tile are accumulated by direct differences
-//   (fp32 for fp32/fp16/bf16, fp64 for fp64), with the point loop innermost so that it vectorises
-//   (the hot loop is compiled for AVX-512 / AVX2+FMA / baseline and chosen at run time on x86-64).
-// * Hits (row-in-chunk, dst, squared distance) are appended to the chunk's own list (count and
-//   fill in one distance pass, no recomputation). With max_neighbors = k every row keeps a
-//   bounded max-heap of its k best (distance, dst) candidates instead.
+// * The A-nodes of every pair are cut into chunks of R rows (16 <= R <= 256, never spanning two
+//   pairs; R shrinks so that every thread gets several chunks). Threads take chunks from a
+//   shared counter (dynamic load balancing); a chunk's result depends only on the chunk, so the
+//   output is identical for any thread count and schedule.
+// * A chunk walks its pair's B points in tiles of `tile` points (D * tile <= 8192 values). Each
+//   tile is transposed once into a thread-local (D, tile) buffer and reused by every row of the
+//   chunk: four A rows at a time, the squared distances to all points of the tile are
+//   accumulated by direct differences (fp32 for fp32/fp16/bf16, fp64 for fp64) in registers,
+//   the point loop innermost (vectorised; on x86-64 with GCC the micro-kernel is compiled for
+//   AVX-512, AVX2+FMA and the baseline ISA and picked at run time), and compared with r*r
+//   into 16-bit hit masks.
+// * Set mask bits become hits (row-in-chunk, dst, squared distance) appended to a thread-local
+//   list, copied to an exact-size per-chunk list when the chunk ends: one distance pass does the
+//   count and the fill, nothing is recomputed. With max_neighbors = k each row keeps a bounded
+//   max-heap of its k best (distance, dst) candidates, re-sorted by dst when the chunk ends.
 // * A shared atomic edge count lets max_edges stop the storing early: once the count exceeds
-//   max_edges every chunk only counts, so the error (with the exact count) is raised before
-//   src/dst/dist are allocated and without holding more than ~max_edges hits.
+//   max_edges every chunk only counts (popcounts), so the error (with the exact count) is raised
+//   before src/dst/dist are allocated and without holding much more than max_edges hits.
 // * Prefix sum over the per-row counts gives the CSR offsets; a parallel fill writes src, dst,
-//   dist in canonical (src, dst) order (within a row, hits arrive in increasing dst).
+//   dist in canonical (src, dst) order (within a row, hits arrive in increasing dst) and frees
+//   each chunk's list as it goes.
 //
 // Peak extra memory (beyond inputs and outputs): sizeof(Hit) * E (12 bytes per edge for fp32,
-// 16 for fp64; the lists are shrunk to fit when a chunk ends, a chunk's list may transiently
-// reach twice its size while growing) + 8 * (NA + 1) bytes of row offsets + per thread one
-// (D, tile) tile and a (4, tile) distance block (<= 48 KiB) + with max_neighbors = k,
-// kChunkRows * min(k, M_b) candidates per thread. Never an N x M buffer. Non-contiguous inputs
+// 16 for fp64) + 8 * (NA + 1) bytes of row offsets + per thread: the (D, tile) tile, a (4, tile)
+// distance block and masks (< 48 KiB), the current chunk's hit list (<= 2x its hits) and, with
+// max_neighbors = k, R * min(k, M_b) heap entries. Never an N x M buffer. Non-contiguous inputs
 // are copied (contiguous()); fp16/bf16 inputs are converted to fp32 copies (O(input)).
+// Measured (B=8, N=M=1024, D=16, E=261k): 7.5 MiB peak RSS growth including the 5 MiB of
+// outputs, vs 49 MiB for torch.cdist + (<= r) + nonzero.
 //
 // Backward: grad_xa is a CSR reduction over src (src sorted: ranges from counts; if a caller
 // passes an unsorted src, a stable counting sort is used instead, same result order: ascending

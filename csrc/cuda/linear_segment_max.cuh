@@ -2,8 +2,8 @@
 //
 // Forward: one warp per segment. The block keeps weight^T (Cin x CmidP, CmidP = Cmid rounded up
 // to 16, zero padded) and bias in shared memory. The warp walks its segment in tiles of 32 rows:
-// the tile (32 rows x KC = 32 input columns at a time) is gathered cooperatively into the warp's
-// shared-memory buffer (row stride KC + 1, conflict free), then lane i computes the 16 outputs
+// the tile (32 rows x KC = 32 input columns at a time) is gathered row by row (coalesced) into
+// the warp's shared-memory buffer (row stride KC + 1, conflict free), then lane i computes the 16 outputs
 // y[c] = bias[c] + sum_k x[row_i, k] * w[c, k] (fp32 / fp64 accumulation, ascending k) for its
 // row, reading w^T with uniform (broadcast) 16-byte shared loads. It keeps a running (max,
 // position) per channel; the 32 lanes are then merged by a reduce-scatter butterfly (16 -> 8 ->
@@ -106,16 +106,14 @@ __global__ void __launch_bounds__(256)
         for (int c = 0; c < kLinCh; ++c) y[c] = bsh[c0 + c];
         for (int k0 = 0; k0 < Cin; k0 += kLinKC) {
           const int kc = (Cin - k0) < kLinKC ? (Cin - k0) : kLinKC;
-          const int total = nrows * kc;
           __syncwarp();
-          for (int base = 0; base < total; base += 32) {
-            const int idx = base + lane;
-            const int i = idx / kc;
-            const int kk = idx - i * kc;
-            const int64_t r = __shfl_sync(kFullMask, myrow, i & 31);
-            if (idx < total)
-              tile[i * kLinTileStride + kk] =
-                  r >= 0 ? static_cast<acc>(x[r * Cin + k0 + kk]) : acc(0);
+          // gather: one coalesced row segment per step (row i's index comes from lane i)
+#pragma unroll 4
+          for (int i = 0; i < nrows; ++i) {
+            const int64_t r = __shfl_sync(kFullMask, myrow, i);
+            if (lane < kc)
+              tile[i * kLinTileStride + lane] =
+                  r >= 0 ? static_cast<acc>(x[r * Cin + k0 + lane]) : acc(0);
           }
           __syncwarp();
           if (myrow >= 0) {

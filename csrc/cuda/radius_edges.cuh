@@ -139,11 +139,11 @@ __global__ void sqnorm_kernel(const float* __restrict__ x, int64_t N, int64_t D,
 }
 
 // Tensor-core tile kernel (float). FILL = false: count pass; true: fill pass.
-template <bool FILL>
-__global__ void __launch_bounds__(256)
+template <bool FILL, bool VEC4>
+__global__ void __launch_bounds__(256, 2)
     radius_tc_kernel(const float* __restrict__ xa, const float* __restrict__ xb,
                      const float* __restrict__ sqa, const float* __restrict__ sqb, RadiusMeta meta,
-                     int64_t D, float r2, float eps_tc, float eps_acc, bool vec4,
+                     int64_t D, float r2, float eps_tc, float eps_acc,
                      int* __restrict__ slot_counts, const int* __restrict__ slot_prefix,
                      const int64_t* __restrict__ hits, const int64_t* __restrict__ incl,
                      int64_t k, int64_t* __restrict__ src, int64_t* __restrict__ dst,
@@ -177,45 +177,58 @@ __global__ void __launch_bounds__(256)
   const int wm = warp >> 1;  // 0..3: rows wm*32
   const int wn = warp & 1;   // 0..1: cols wn*64
 
-  for (int64_t k0 = 0; k0 < D; k0 += kRTK) {
-    __syncthreads();
-    if (vec4) {
+  // K loop with register prefetch: the global loads of chunk c+1 are in flight while the
+  // tensor cores work on chunk c (one shared buffer, two barriers per chunk).
+  // Thread t loads rows r0 + RSTEP*j of both operands at columns kq (vec4: 4 floats).
+  constexpr int kNL = VEC4 ? 4 : 16;              // loads per thread per operand
+  constexpr int kW = VEC4 ? 4 : 1;                // floats per load
+  constexpr int kCols = kRTK / kW;                // loads per row (8 or 32)
+  constexpr int kRStep = 256 / kCols;             // rows between a thread's loads (32 or 8)
+  const int r0 = tid / kCols;
+  const int kq = (tid % kCols) * kW;
+  const float* ga = xa + (a0 + row0 + r0) * D + kq;
+  const float* gb = xb + (b0 + col0 + r0) * D + kq;
+  const int64_t gstep = static_cast<int64_t>(kRStep) * D;
+  unsigned okA = 0, okB = 0;
 #pragma unroll
-      for (int j = 0; j < (kRTM * kRTK / 4) / 256; ++j) {
-        const int idx = tid + 256 * j;
-        const int i = idx / (kRTK / 4);
-        const int kq = idx - i * (kRTK / 4);
-        const int64_t kk = k0 + 4 * kq;
+  for (int j = 0; j < kNL; ++j) {
+    if (row0 + r0 + kRStep * j < na) okA |= 1u << j;
+    if (col0 + r0 + kRStep * j < nbn) okB |= 1u << j;
+  }
+  float ra[kNL * kW], rb[kNL * kW];
+  auto gload = [&](int64_t k0) {
+    const bool kin = k0 + kq < D;  // D % 4 == 0 on the vec4 path
+#pragma unroll
+    for (int j = 0; j < kNL; ++j) {
+      if (VEC4) {
         float4 va = make_float4(0.f, 0.f, 0.f, 0.f), vb = va;
-        if (row0 + i < na && kk < D)
-          va = *reinterpret_cast<const float4*>(xa + (a0 + row0 + i) * D + kk);
-        if (col0 + i < nbn && kk < D)
-          vb = *reinterpret_cast<const float4*>(xb + (b0 + col0 + i) * D + kk);
-        float* pa_s = As + i * kRTKP + 4 * kq;
-        float* pb_s = Bs + i * kRTKP + 4 * kq;
-        pa_s[0] = wmma::__float_to_tf32(va.x);
-        pa_s[1] = wmma::__float_to_tf32(va.y);
-        pa_s[2] = wmma::__float_to_tf32(va.z);
-        pa_s[3] = wmma::__float_to_tf32(va.w);
-        pb_s[0] = wmma::__float_to_tf32(vb.x);
-        pb_s[1] = wmma::__float_to_tf32(vb.y);
-        pb_s[2] = wmma::__float_to_tf32(vb.z);
-        pb_s[3] = wmma::__float_to_tf32(vb.w);
-      }
-    } else {
-      for (int j = 0; j < (kRTM * kRTK) / 256; ++j) {
-        const int idx = tid + 256 * j;
-        const int i = idx / kRTK;
-        const int kq = idx - i * kRTK;
-        const int64_t kk = k0 + kq;
-        float va = 0.f, vb = 0.f;
-        if (row0 + i < na && kk < D) va = xa[(a0 + row0 + i) * D + kk];
-        if (col0 + i < nbn && kk < D) vb = xb[(b0 + col0 + i) * D + kk];
-        As[i * kRTKP + kq] = wmma::__float_to_tf32(va);
-        Bs[i * kRTKP + kq] = wmma::__float_to_tf32(vb);
+        if (kin && ((okA >> j) & 1u)) va = *reinterpret_cast<const float4*>(ga + j * gstep + k0);
+        if (kin && ((okB >> j) & 1u)) vb = *reinterpret_cast<const float4*>(gb + j * gstep + k0);
+        ra[4 * j] = va.x; ra[4 * j + 1] = va.y; ra[4 * j + 2] = va.z; ra[4 * j + 3] = va.w;
+        rb[4 * j] = vb.x; rb[4 * j + 1] = vb.y; rb[4 * j + 2] = vb.z; rb[4 * j + 3] = vb.w;
+      } else {
+        ra[j] = (kin && ((okA >> j) & 1u)) ? ga[j * gstep + k0] : 0.f;
+        rb[j] = (kin && ((okB >> j) & 1u)) ? gb[j * gstep + k0] : 0.f;
       }
     }
+  };
+  auto sstore = [&]() {
+#pragma unroll
+    for (int j = 0; j < kNL; ++j) {
+      const int i = r0 + kRStep * j;
+#pragma unroll
+      for (int t = 0; t < kW; ++t) {
+        As[i * kRTKP + kq + t] = wmma::__float_to_tf32(ra[kW * j + t]);
+        Bs[i * kRTKP + kq + t] = wmma::__float_to_tf32(rb[kW * j + t]);
+      }
+    }
+  };
+  if (D > 0) gload(0);
+  for (int64_t k0 = 0; k0 < D; k0 += kRTK) {
+    __syncthreads();  // the previous chunk's fragments have been read
+    sstore();
     __syncthreads();
+    if (k0 + kRTK < D) gload(k0 + kRTK);
 #pragma unroll
     for (int ks = 0; ks < kRTK / 8; ++ks) {
       wmma::fragment<wmma::matrix_a, 16, 16, 8, wmma::precision::tf32, wmma::row_major> af[2];

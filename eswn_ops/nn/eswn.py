@@ -12,6 +12,7 @@ from eswn_ops import _validate as V
 from eswn_ops.edge_set import EdgeSet, pad_to_flat
 from eswn_ops.nn.functional import EswnOps, Stream, TorchOps, batch_norm, cross, recompute
 from eswn_ops.nn.functional import weave_stream
+from eswn_ops.nn.composed import torch_radius_edges
 from eswn_ops.reference import edge_distance
 
 
@@ -78,13 +79,17 @@ class ESWN(nn.Module):
         max_neighbors / max_edges: passed to radius_edges.
         memory_efficient: save only each layer's inputs and recompute the layer in backward.
         impl: "eswn" (the package's ops) or "torch" (plain torch composition, the baseline).
+        fused: "auto" (default) runs each weaving layer as one fused Triton layer (forward and
+            backward, eswn_ops.triton.weave) on CUDA tensors when Triton is available and the
+            cross mode is supported; True forces it (also on CPU under TRITON_INTERPRET=1);
+            False always uses the composition of ops (with recompute if memory_efficient).
     """
 
     def __init__(self, in_channels: int, split: Optional[int] = 16, layers: int = 10,
                  channels: int = 16, radius: Optional[float] = 0.5, cross: str = "mean",
                  normalize: bool = True, max_neighbors: Optional[int] = None,
                  max_edges: Optional[int] = None, memory_efficient: bool = True,
-                 impl: str = "eswn"):
+                 impl: str = "eswn", fused="auto"):
         super().__init__()
         if split is not None and not (0 < split < in_channels):
             raise ValueError(f"split must be in (0, in_channels={in_channels}) or None, "
@@ -106,6 +111,9 @@ class ESWN(nn.Module):
         self.max_edges = max_edges
         self.memory_efficient = memory_efficient
         self.impl = impl
+        if fused not in ("auto", True, False):
+            raise ValueError(f"fused must be 'auto', True or False, got {fused!r}")
+        self.fused = fused
         pt = in_channels if split is None else split
         cin = 2 * pt + 1
         mods = []
@@ -123,8 +131,13 @@ class ESWN(nn.Module):
         fa_dis, fa_pt = split_features(fa, self.split, self.normalize)
         fb_dis, fb_pt = split_features(fb, self.split, self.normalize)
         r = math.inf if self.radius is None else self.radius
-        es = EdgeSet.from_radius(fa_dis, fb_dis, ptr_a, ptr_b, r, self.max_neighbors,
-                                 self.max_edges)
+        if self.impl == "torch":  # the baseline: cdist + threshold + nonzero per pair
+            src, dst, dist = torch_radius_edges(fa_dis, fb_dis, ptr_a, ptr_b, r,
+                                                self.max_neighbors)
+            es = EdgeSet._derive(src, dst, ptr_a, ptr_b, fa.shape[0], fb.shape[0], dist)
+        else:
+            es = EdgeSet.from_radius(fa_dis, fb_dis, ptr_a, ptr_b, r, self.max_neighbors,
+                                     self.max_edges)
         dist = es.dist
         if extra_edges is not None:
             es = es.union(*extra_edges)
@@ -192,7 +205,12 @@ class ESWN(nn.Module):
             return run_layer(layer, zA, zB, sa, sb, p, update_stats)
 
         state = (fa_pt, fb_pt, dist)
+        weave_layer = self._fused_layer(dist)
         for i, layer in enumerate(self.layers):
+            if weave_layer is not None:
+                state = weave_layer(state, idx, layer.tensors(), layer.bn_a, layer.bn_b,
+                                    i == 0, mode)
+                continue
             body = first if i == 0 else later
             fn = _bind(body, layer)
             args = (*state, *idx, *layer.tensors())
@@ -205,6 +223,30 @@ class ESWN(nn.Module):
         sA = batch_norm(o.linear(gA), o.bn_a, o.bn_a.weight, o.bn_a.bias, True)
         sB = batch_norm(o.linear(gB), o.bn_b, o.bn_b.weight, o.bn_b.bias, True)
         return ((sA + sB) * 0.5)[:, 0]
+
+
+    def _fused_layer(self, like: Tensor):
+        """The fused Triton weaving layer when it applies to this call, else None."""
+        if self.fused is False or self.impl != "eswn":
+            return None
+        if self.fused == "auto" and like.device.type != "cuda":
+            return None
+        from eswn_ops._lib import get_backend, triton_available
+
+        if self.fused == "auto" and get_backend() in ("reference", "compiled"):
+            return None  # an explicit backend choice keeps the composition of ops
+        if not triton_available():
+            if self.fused is True:
+                raise RuntimeError("fused=True needs triton")
+            return None
+        from eswn_ops.triton.weave import supported, weave_layer
+
+        if not supported(self.cross, like.device, like.dtype):
+            if self.fused is True:
+                raise RuntimeError(f"the fused layer does not support cross={self.cross!r} "
+                                   f"on {like.device} / {like.dtype}")
+            return None
+        return weave_layer
 
 
 def _bind(body, layer):

@@ -65,7 +65,16 @@ def batch_norm(v: Tensor, bn: torch.nn.BatchNorm1d, weight: Tensor, bias: Tensor
                update_stats: bool) -> Tensor:
     """nn.BatchNorm1d's forward over the edge dimension (weight/bias passed explicitly),
     optionally without touching its running statistics: the recomputation in backward must
-    not count a batch twice."""
+    not count a batch twice.
+
+    A BatchNorm flagged by ``eswn_ops.nn.sync.convert_sync_batchnorm`` (or an nn.SyncBatchNorm)
+    takes its statistics over the edges of every process when a process group is initialised
+    (``eswn_ops.nn.sync.sync_batch_norm``)."""
+    if (getattr(bn, "eswn_sync", False) or isinstance(bn, torch.nn.SyncBatchNorm)) and \
+            torch.distributed.is_available() and torch.distributed.is_initialized():
+        from eswn_ops.nn.sync import sync_batch_norm
+
+        return sync_batch_norm(v, bn, weight, bias, update_stats)
     if bn.training or not bn.track_running_stats:
         if update_stats and bn.track_running_stats:
             bn.num_batches_tracked.add_(1)

@@ -92,8 +92,10 @@ def check_segments(x: torch.Tensor, ptr: torch.Tensor, perm) -> None:
         raise ValueError("ptr must have at least one entry (S+1 offsets)")
     if perm is not None:
         check_index("perm", perm, x.device)
-        if perm.numel() != x.shape[0]:
-            raise ValueError(f"perm has {perm.numel()} entries, expected x.size(0) = {x.shape[0]}")
+        # torch._check_value: ValueError in eager, a deferred runtime assert (no guard) when
+        # the sizes are unbacked symbols under torch.compile
+        torch._check_value(perm.numel() == x.shape[0],
+                           lambda: f"perm has {perm.numel()} entries, expected x.size(0) = {x.shape[0]}")
 
 
 # ----------------------------------------------------------------------------------------
@@ -149,3 +151,20 @@ def argmax_merge(v, valid, pos, best, bnan, bpos):
     bnan = tl.where(take, tnan, bnan)
     bpos = tl.where(take, tpos, bpos)
     return best, bnan, bpos
+
+
+def known_zero(n) -> bool:
+    """True when the (possibly symbolic) size n is known to be 0. Under torch.compile a size
+    can be unbacked (e.g. the edge count of radius_edges); we then answer False and launch
+    anyway: the kernels handle empty ranges, so this is only a shortcut, never a guard."""
+    if isinstance(n, int):
+        return n == 0
+    try:
+        from torch.fx.experimental.symbolic_shapes import guard_or_false
+    except ImportError:  # older torch
+        return bool(n == 0)
+    return guard_or_false(n == 0)
+
+
+def any_zero(*ns) -> bool:
+    return any(known_zero(n) for n in ns)

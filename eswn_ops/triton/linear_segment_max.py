@@ -27,7 +27,7 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import (acc_dtype, argmax_merge, block_c, block_rows, check_float,
+from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_merge, block_c, block_rows, check_float,
                                     check_segments, seg_bounds, seg_rows)
 
 
@@ -78,15 +78,16 @@ def _lsm_bwd_x(g_ptr, arg_ptr, w_ptr, gx_ptr, E, CIN, CMID,
     ok = cm & (a >= 0) & (a < E)
     a = tl.where(ok, a, -1)
     acc = tl.zeros([BLOCK_C, BLOCK_K], ACC)
+    first = tl.full([BLOCK_C], -1, tl.int32)  # first channel holding the same row
     for c2 in range(0, CMID):
         a2 = tl.load(arg_ptr + s * CMID + c2).to(tl.int64)
         g2 = tl.load(g_ptr + s * CMID + c2).to(ACC)
         w2 = tl.load(w_ptr + c2 * CIN + ks, mask=km, other=0.0).to(ACC)
-        coef = tl.where(ok & (a == a2), g2, 0.0)
+        same = ok & (a == a2)
+        first = tl.where(same & (first < 0), c2, first)
+        coef = tl.where(same, g2, 0.0)
         acc += coef[:, None] * w2[None, :]
     # representative of each distinct row: its first channel
-    same = (a[:, None] == a[None, :]) & ok[None, :]
-    first = tl.min(tl.where(same, cs[None, :], BLOCK_C), axis=1)
     rep = ok & (first == cs)
     tl.store(gx_ptr + a[:, None] * CIN + ks[None, :], acc.to(gx_ptr.dtype.element_ty),
              mask=rep[:, None] & km[None, :])
@@ -151,7 +152,7 @@ def _lsm_op(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
     E, CIN = x.shape
     CMID = weight.shape[0]
     S = ptr.shape[0] - 1
-    if E == 0 or S == 0 or CMID == 0:
+    if any_zero(S, CMID):
         return (x.new_zeros((S, CMID)),
                 torch.full((S, CMID), -1, dtype=torch.int64, device=x.device))
     x = x.contiguous()
@@ -182,7 +183,7 @@ def _lsm_backward_op(grad_out: Tensor, arg: Tensor, x: Tensor,
     S, CMID = grad_out.shape
     E, CIN = x.shape
     grad_x = x.new_zeros((E, CIN))
-    if S == 0 or CMID == 0 or CIN == 0 or E == 0:
+    if any_zero(S, CMID, CIN):
         return grad_x, weight.new_zeros(weight.shape), weight.new_zeros((CMID,))
     g = grad_out.contiguous()
     a = arg.contiguous()
@@ -196,7 +197,7 @@ def _lsm_backward_op(grad_out: Tensor, arg: Tensor, x: Tensor,
     wrap_triton(_lsm_bwd_x)[(S, triton.cdiv(CIN, BK))](
         g, a, w, grad_x, E, CIN, CMID, IS_F64=f64, BLOCK_C=BCF, BLOCK_K=BK)
     # grad_weight / grad_bias: two-stage fixed-order reduction over segments
-    nch = max(1, min(triton.cdiv(S, 16), 256))
+    nch = torch.sym_max(1, torch.sym_min(triton.cdiv(S, 16), 256))
     chunk = triton.cdiv(S, nch)
     nch = triton.cdiv(S, chunk)
     pw = torch.empty((nch, CMID, CIN), dtype=acc, device=x.device)

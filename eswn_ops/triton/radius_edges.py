@@ -39,7 +39,7 @@ from torch import Tensor
 from torch._subclasses.functional_tensor import FunctionalTensorMode
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import (FLOAT_DTYPES, acc_dtype, block_c, check_index, seg_bounds)
+from eswn_ops.triton._utils import (FLOAT_DTYPES, acc_dtype, any_zero, known_zero, block_c, check_index, seg_bounds)
 
 _BIG = 0x3FFFFFFFFFFFFFFF
 
@@ -313,7 +313,7 @@ def _radius_backward_op(grad_dist: Tensor, xa: Tensor, xb: Tensor, src: Tensor, 
     dev = xa.device
     grad_xa = torch.zeros((NA, D), dtype=xa.dtype, device=dev)
     grad_xb = torch.zeros((NB, D), dtype=xb.dtype, device=dev)
-    if E == 0 or D == 0:
+    if any_zero(D):
         return grad_xa, grad_xb
     g = grad_dist.contiguous()
     xa_c = xa.contiguous()
@@ -324,12 +324,12 @@ def _radius_backward_op(grad_dist: Tensor, xa: Tensor, xb: Tensor, src: Tensor, 
     f64 = xa.dtype == torch.float64
     BD = block_c(D, cap=64)
     BE = max(1, min(64, 2048 // BD))
-    if NA > 0:
+    if not known_zero(NA):
         row_ptr = torch.searchsorted(src, torch.arange(NA + 1, device=dev, dtype=src.dtype))
         wrap_triton(_dist_grad)[(NA, triton.cdiv(D, BD))](
             g, xa_c, xb_c, dst, dist, row_ptr, row_ptr, grad_xa, NB, E, D,
             HAS_ORDER=False, IS_F64=f64, BLOCK_E=BE, BLOCK_D=BD)
-    if NB > 0:
+    if not known_zero(NB):
         sdst, order = torch.sort(dst, stable=True)
         col_ptr = torch.searchsorted(sdst, torch.arange(NB + 1, device=dev, dtype=sdst.dtype))
         wrap_triton(_dist_grad)[(NB, triton.cdiv(D, BD))](

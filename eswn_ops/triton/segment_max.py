@@ -22,7 +22,7 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import (argmax_merge, block_c, block_rows, check_float,
+from eswn_ops.triton._utils import (any_zero, argmax_merge, block_c, block_rows, check_float,
                                     check_segments, seg_bounds, seg_rows)
 
 
@@ -72,7 +72,7 @@ def _segment_max_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tu
     check_segments(x, ptr, perm)
     E, C = x.shape
     S = ptr.shape[0] - 1
-    if E == 0 or S == 0 or C == 0:
+    if any_zero(S, C):
         return (x.new_zeros((S, C)),
                 torch.full((S, C), -1, dtype=torch.int64, device=x.device))
     x = x.contiguous()
@@ -98,7 +98,7 @@ def _segment_max_fake(x, ptr, perm=None):
 def _segment_max_backward_op(grad_out: Tensor, arg: Tensor, num_rows: int) -> Tensor:
     S, C = grad_out.shape
     grad_x = grad_out.new_zeros((num_rows, C))
-    if S == 0 or C == 0 or num_rows == 0:
+    if any_zero(S, C, num_rows):
         return grad_x
     g = grad_out.contiguous()
     a = arg.contiguous()

@@ -16,7 +16,7 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import block_c, block_rows, check_float, check_segments, seg_bounds, seg_rows
+from eswn_ops.triton._utils import any_zero, block_c, block_rows, check_float, check_segments, seg_bounds, seg_rows
 
 
 @triton.jit
@@ -51,7 +51,7 @@ def _mean_gather_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Te
     E, C = x.shape
     S = ptr.shape[0] - 1
     out = torch.zeros_like(x, memory_format=torch.contiguous_format)
-    if E == 0 or S == 0 or C == 0:
+    if any_zero(S, C):
         return out
     x = x.contiguous()
     ptr = ptr.contiguous()

@@ -19,7 +19,7 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import block_c, block_rows, check_float, check_segments, seg_bounds, seg_rows
+from eswn_ops.triton._utils import any_zero, block_c, block_rows, check_float, check_segments, seg_bounds, seg_rows
 
 
 @triton.jit
@@ -51,7 +51,7 @@ def _softmax_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, E, C,
         v = tl.load(x_ptr + row[:, None] * C + cols[None, :], mask=m, other=0.0).to(ACC)
         den2 += tl.where(m, tl.exp(v - mx[None, :]), 0.0)
     den = tl.sum(den2, axis=0)
-    logden = tl.log(den)
+    logden = tl.log(tl.where(cm, den, 1.0))
     for p in range(start, end, BLOCK_R):
         pos = p + tl.arange(0, BLOCK_R)
         row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
@@ -118,7 +118,7 @@ def _softmax_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None, log: bool
     E, C = x.shape
     S = ptr.shape[0] - 1
     out = torch.zeros_like(x, memory_format=torch.contiguous_format)
-    if E == 0 or S == 0 or C == 0:
+    if any_zero(S, C):
         return out
     _launch(_softmax_fwd, (x.contiguous(),), ptr, perm, out, E, C, log, x.dtype)
     return out
@@ -135,7 +135,7 @@ def _softmax_backward_op(grad_out: Tensor, out: Tensor, ptr: Tensor,
     E, C = out.shape
     S = ptr.shape[0] - 1
     grad_x = torch.zeros_like(out, memory_format=torch.contiguous_format)
-    if E == 0 or S == 0 or C == 0:
+    if any_zero(S, C):
         return grad_x
     _launch(_softmax_bwd, (grad_out.contiguous(), out.contiguous()), ptr, perm, grad_x, E, C,
             log, out.dtype)

@@ -1,0 +1,55 @@
+"""Timing helpers shared by the GPU benchmarks: CUDA-event medians and the copy ceiling."""
+from __future__ import annotations
+
+import statistics
+import subprocess
+import time
+
+import torch
+
+
+def cuda_time(fn, warmup=3, repeats=20):
+    """Median milliseconds of fn() measured with CUDA events (after warm-up)."""
+    for _ in range(warmup):
+        fn()
+    torch.cuda.synchronize()
+    ts = []
+    for _ in range(repeats):
+        a = torch.cuda.Event(enable_timing=True)
+        b = torch.cuda.Event(enable_timing=True)
+        a.record()
+        fn()
+        b.record()
+        b.synchronize()
+        ts.append(a.elapsed_time(b))
+    return statistics.median(ts)
+
+
+def copy_bandwidth(nbytes=2 << 30):
+    """Measured device-to-device copy rate in GB/s, counting bytes read plus bytes written."""
+    x = torch.empty(nbytes // 4, dtype=torch.float32, device="cuda").uniform_()
+    y = torch.empty_like(x)
+    ms = cuda_time(lambda: y.copy_(x), warmup=3, repeats=20)
+    del x, y
+    return 2 * nbytes / (ms * 1e-3) / 1e9
+
+
+def peak_extra(fn):
+    """(result, peak allocated bytes above what was allocated before fn)."""
+    torch.cuda.synchronize()
+    torch.cuda.empty_cache()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    out = fn()
+    torch.cuda.synchronize()
+    return out, torch.cuda.max_memory_allocated() - base
+
+
+def meta():
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True).stdout.strip() or "unknown"
+    except Exception:
+        commit = "unknown"
+    return dict(card=torch.cuda.get_device_name(), torch=torch.__version__,
+                date=time.strftime("%Y-%m-%d"), commit=commit)

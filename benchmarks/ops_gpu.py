@@ -1,0 +1,105 @@
+"""Per-op GPU benchmark: compiled CUDA vs Triton vs the torch composition, with achieved
+bandwidth against a measured device copy (bytes = inputs read once + outputs written once).
+
+    python benchmarks/ops_gpu.py [--sizes 262144 4194304] [--channels 16] [--out DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import eswn_ops  # noqa: E402
+from benchmarks._timing import copy_bandwidth, cuda_time, meta  # noqa: E402
+from benchmarks.ops_cpu import (torch_linear_segment_max, torch_mean_gather,  # noqa: E402
+                                torch_segment_max, torch_softmax)
+
+
+def graph(E, deg, device):
+    """E edges, deg per A-node; B-nodes drawn at random (grouped through a permutation)."""
+    g = torch.Generator(device="cpu").manual_seed(0)
+    na = E // deg
+    src = torch.arange(na).repeat_interleave(deg)
+    dst = torch.randint(0, na, (E,), generator=g)
+    row_ptr = torch.arange(na + 1) * deg
+    col_perm = torch.sort(dst, stable=True).indices
+    col_ptr = torch.zeros(na + 1, dtype=torch.long)
+    col_ptr[1:] = torch.bincount(dst, minlength=na).cumsum(0)
+    return [t.to(device) for t in (src, dst, row_ptr, col_perm, col_ptr)] + [na]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--sizes", type=int, nargs="+", default=[262144, 4194304])
+    p.add_argument("--channels", type=int, default=16)
+    p.add_argument("--deg", type=int, default=32)
+    p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
+    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
+    args = p.parse_args(argv)
+    dev = torch.device("cuda")
+    bw = copy_bandwidth()
+    C = args.channels
+    rows = []
+    backends = [b for b in args.backends
+                if (b == "compiled" and eswn_ops.compiled_has_cuda()) or
+                (b == "triton" and eswn_ops.triton_available())]
+    for E in args.sizes:
+        src, dst, row_ptr, col_perm, col_ptr, na = graph(E, args.deg, dev)
+        S = na
+        x = torch.randn(E, C, device=dev)
+        w = torch.randn(C, C, device=dev)
+        b = torch.randn(C, device=dev)
+        f4 = 4
+        cases = {
+            "segment_max(src)": (lambda: eswn_ops.segment_max(x, row_ptr),
+                                 lambda: torch_segment_max(x, src, na),
+                                 E * C * f4 + (S + 1) * 8 + S * C * (f4 + 8)),
+            "segment_max(dst,perm)": (lambda: eswn_ops.segment_max(x, col_ptr, col_perm),
+                                      lambda: torch_segment_max(x, dst, na),
+                                      E * C * f4 + E * 8 + (S + 1) * 8 + S * C * (f4 + 8)),
+            "linear_segment_max(src)": (lambda: eswn_ops.linear_segment_max(x, w, b, row_ptr),
+                                        lambda: torch_linear_segment_max(x, w, b, src, na),
+                                        E * C * f4 + (S + 1) * 8 + S * C * (f4 + 8)),
+            "segment_mean_gather(dst,perm)": (
+                lambda: eswn_ops.segment_mean_gather(x, col_ptr, col_perm),
+                lambda: torch_mean_gather(x, dst, na), 2 * E * C * f4 + E * 8 + (S + 1) * 8),
+            "segment_softmax(src)": (lambda: eswn_ops.segment_softmax(x, row_ptr),
+                                     lambda: torch_softmax(x, src, na),
+                                     2 * E * C * f4 + (S + 1) * 8),
+            "segment_softmax(dst,perm)": (lambda: eswn_ops.segment_softmax(x, col_ptr, col_perm),
+                                          lambda: torch_softmax(x, dst, na),
+                                          2 * E * C * f4 + E * 8 + (S + 1) * 8),
+        }
+        for name, (ours, theirs, nbytes) in cases.items():
+            row = dict(op=name, E=E, C=C, bytes=nbytes)
+            with eswn_ops.trusted_indices():
+                for be in backends:
+                    with eswn_ops.backend(be):
+                        ms = cuda_time(ours)
+                    row[f"{be}_ms"] = ms
+                    row[f"{be}_GBps"] = nbytes / (ms * 1e-3) / 1e9
+                    row[f"{be}_frac_copy"] = row[f"{be}_GBps"] / bw
+            row["torch_ms"] = cuda_time(theirs)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    m = dict(meta(), copy_GBps=bw)
+    print(f"\nGPU ops ({m['card']}, torch {m['torch']}, {m['date']}, commit {m['commit']}); "
+          f"measured copy {bw:.0f} GB/s")
+    hdr = f"{'op':<30} {'E':>8} " + " ".join(f"{b + ' ms':>12} {'%copy':>6}" for b in backends)
+    print(hdr + f" {'torch ms':>9}")
+    for r in rows:
+        cells = " ".join(f"{r[b + '_ms']:>12.4f} {100 * r[b + '_frac_copy']:>5.0f}%"
+                         for b in backends)
+        print(f"{r['op']:<30} {r['E']:>8} {cells} {r['torch_ms']:>9.4f}")
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "ops_gpu.json"), "w") as fh:
+        json.dump(dict(meta=m, rows=rows), fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,89 @@
+"""radius_edges on the GPU against torch.cdist + threshold + nonzero: time and peak memory.
+
+Default size (issue 4): B = 8, N = M = 4096, D = 240, r chosen for ~32 neighbours per A-node.
+    python benchmarks/radius_gpu.py [--out DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import eswn_ops  # noqa: E402
+from benchmarks._timing import cuda_time, meta, peak_extra  # noqa: E402
+
+
+def cdist_threshold(xa, xb, B, N, M, r):
+    d = torch.cdist(xa.view(B, N, -1), xb.view(B, M, -1))
+    b, n, m = (d <= r).nonzero(as_tuple=True)
+    return b * N + n, b * M + m, d[b, n, m]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--n", type=int, default=4096)
+    p.add_argument("--dim", type=int, default=240)
+    p.add_argument("--k", type=int, default=32, help="target neighbours per A-node")
+    p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
+    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
+    args = p.parse_args(argv)
+    dev = torch.device("cuda")
+    B, N, D = args.batch, args.n, args.dim
+    g = torch.Generator(device="cpu").manual_seed(0)
+    # clustered data so that a radius gives a few dozen neighbours (isotropic 240-D data
+    # concentrates every distance near sqrt(2))
+    centers = torch.randn(B, N // 32, D, generator=g)
+    xa = (centers.repeat_interleave(32, 1) + 0.35 * torch.randn(B, N, D, generator=g))
+    xb = (centers.repeat_interleave(32, 1) + 0.35 * torch.randn(B, N, D, generator=g))
+    xa = F.normalize(xa, dim=-1).reshape(B * N, D).to(dev)
+    xb = F.normalize(xb, dim=-1).reshape(B * N, D).to(dev)
+    d0 = torch.cdist(xa[:N], xb[:N])
+    r = float(d0.flatten().kthvalue(args.k * N).values)
+    del d0
+    pa = (torch.arange(B + 1) * N).to(dev)
+    rows = []
+    ref, ref_peak = peak_extra(lambda: cdist_threshold(xa, xb, B, N, N, r))
+    out_bytes = sum(t.numel() * t.element_size() for t in ref)
+    ms = cuda_time(lambda: cdist_threshold(xa, xb, B, N, N, r), warmup=2, repeats=10)
+    rows.append(dict(variant="cdist+threshold+nonzero", ms=ms, peak_bytes=ref_peak,
+                     edges=ref[0].numel(), out_bytes=out_bytes))
+    for be in args.backends:
+        if not ((be == "compiled" and eswn_ops.compiled_has_cuda()) or
+                (be == "triton" and eswn_ops.triton_available())):
+            continue
+        with eswn_ops.backend(be):
+            got, peak = peak_extra(lambda: eswn_ops.radius_edges(xa, xb, pa, pa, r))
+            ms = cuda_time(lambda: eswn_ops.radius_edges(xa, xb, pa, pa, r), warmup=2,
+                           repeats=10)
+        same = got[0].numel() == ref[0].numel()
+        rows.append(dict(variant=f"radius_edges[{be}]", ms=ms, peak_bytes=peak,
+                         edges=got[0].numel(), out_bytes=sum(t.numel() * t.element_size()
+                                                             for t in got),
+                         same_count_as_cdist=same))
+        print(json.dumps(rows[-1]), flush=True)
+    m = meta()
+    print(f"\nradius_edges B={B} N=M={N} D={D} r={r:.4f} ({m['card']}, torch {m['torch']}, "
+          f"{m['date']}, commit {m['commit']})")
+    base = rows[0]
+    print(f"{'variant':<26} {'edges':>9} {'ms':>9} {'peak MiB':>10} {'peak/out':>9} "
+          f"{'speedup':>8}")
+    for r_ in rows:
+        r_["speedup_vs_cdist"] = base["ms"] / r_["ms"]
+        r_["peak_over_output"] = r_["peak_bytes"] / max(r_["out_bytes"], 1)
+        print(f"{r_['variant']:<26} {r_['edges']:>9} {r_['ms']:>9.2f} "
+              f"{r_['peak_bytes'] / 2**20:>10.1f} {r_['peak_over_output']:>9.2f} "
+              f"{r_['speedup_vs_cdist']:>7.2f}x")
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "radius_gpu.json"), "w") as fh:
+        json.dump(dict(meta=m, r=r, rows=rows), fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

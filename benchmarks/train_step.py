@@ -1,0 +1,83 @@
+"""ESWN training step (forward + backward, edge selection included) on the GPU: the package
+against the plain torch composition of the same model, time and peak memory.
+
+Default size (issue 4): B = 8, N = M = 1024, L = 10, 16 channels, 32 edges per A-node.
+    python benchmarks/train_step.py [--backends compiled triton] [--out DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import eswn_ops  # noqa: E402
+from benchmarks._timing import cuda_time, meta, peak_extra  # noqa: E402
+from eswn_ops.nn import ESWN  # noqa: E402
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--n", type=int, default=1024)
+    p.add_argument("--layers", type=int, default=10)
+    p.add_argument("--channels", type=int, default=16)
+    p.add_argument("--in-channels", type=int, default=64)
+    p.add_argument("--k", type=int, default=32)
+    p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
+    args = p.parse_args(argv)
+    dev = torch.device("cuda")
+    g = torch.Generator().manual_seed(0)
+    fa = torch.randn(args.batch, args.n, args.in_channels, generator=g).to(dev)
+    fb = torch.randn(args.batch, args.n, args.in_channels, generator=g).to(dev)
+    fa.requires_grad_(True)
+    fb.requires_grad_(True)
+    variants = []
+    for be in args.backends:
+        if (be == "compiled" and eswn_ops.compiled_has_cuda()) or (
+                be == "triton" and eswn_ops.triton_available()):
+            variants.append((f"eswn[{be}]", be, dict()))
+    variants.append(("torch composition", "reference", dict(impl="torch",
+                                                            memory_efficient=False)))
+    rows = []
+    for name, be, kw in variants:
+        torch.manual_seed(0)
+        model = ESWN(args.in_channels, split=16, layers=args.layers, channels=args.channels,
+                     radius=2.0, max_neighbors=args.k, **kw).to(dev).train()
+
+        def step():
+            out = model(fa, fb)
+            out.scores.square().mean().backward()
+            return out.edges.num_edges
+
+        with eswn_ops.backend(be if be != "reference" else "auto"):
+            step()
+            E, peak = peak_extra(step)
+            ms = cuda_time(step, warmup=2, repeats=args.repeats)
+        rows.append(dict(variant=name, E=E, ms=ms, peak_bytes=peak))
+        print(json.dumps(rows[-1]), flush=True)
+        del model
+    base = rows[-1]
+    m = meta()
+    print(f"\nESWN training step B={args.batch} N=M={args.n} L={args.layers} "
+          f"C={args.channels} k={args.k} ({m['card']}, torch {m['torch']}, {m['date']}, "
+          f"commit {m['commit']})")
+    print(f"{'variant':<22} {'E':>8} {'ms':>9} {'peak MiB':>10} {'speedup':>8} {'mem ratio':>9}")
+    for r in rows:
+        r["speedup_vs_torch"] = base["ms"] / r["ms"]
+        r["mem_vs_torch"] = r["peak_bytes"] / base["peak_bytes"]
+        print(f"{r['variant']:<22} {r['E']:>8} {r['ms']:>9.2f} {r['peak_bytes'] / 2**20:>10.1f} "
+              f"{r['speedup_vs_torch']:>7.2f}x {r['mem_vs_torch']:>9.3f}")
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "train_step.json"), "w") as fh:
+        json.dump(dict(meta=m, args=vars(args), rows=rows), fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,299 @@
+// CUDA implementation of radius_edges and radius_edges_backward (kernels: radius_edges.cuh).
+// radius_edges synchronises twice with the host: once to read ptr_a / ptr_b (B+1 values each,
+// needed to shape the grid and validated here), once to read the edge total and the
+// non-finite flags before the outputs are allocated. The backward does not synchronise.
+#include <torch/library.h>
+
+#include <algorithm>
+#include <vector>
+
+#include "eswn_ops/checks.h"
+
+#include "radius_edges.cuh"
+
+namespace eswn_ops {
+namespace cuda {
+namespace {
+
+std::vector<int64_t> host_offsets(const at::Tensor& p, const char* name) {
+  check_index_tensor(p, name);
+  at::Tensor h = p.to(at::kCPU).to(at::kLong).contiguous();
+  const int64_t* d = h.data_ptr<int64_t>();
+  return std::vector<int64_t>(d, d + h.numel());
+}
+
+void check_offsets(const std::vector<int64_t>& p, const char* name, int64_t rows,
+                   const char* xname) {
+  TORCH_CHECK_VALUE(!p.empty(), name, " must have at least one entry (B+1 offsets)");
+  TORCH_CHECK_VALUE(p[0] == 0, name, "[0] must be 0, got ", p[0]);
+  for (size_t i = 1; i < p.size(); ++i)
+    TORCH_CHECK_VALUE(p[i] >= p[i - 1], name, " must be non-decreasing, but ", name, "[", i,
+                      "] = ", p[i], " < ", name, "[", i - 1, "] = ", p[i - 1]);
+  TORCH_CHECK_VALUE(p.back() == rows, name, "[-1] must equal ", xname, ".size(0) = ", rows,
+                    ", got ", p.back());
+}
+
+void launch_nonfinite(const at::Tensor& x, int64_t* flag, cudaStream_t stream) {
+  const int64_t n = x.numel();
+  if (n == 0) return;
+  ESWN_DISPATCH_FEATURES(x.scalar_type(), "radius_nonfinite", [&] {
+    nonfinite_flag_kernel<scalar_t><<<grid_for(n, 256 * 8, 4096), 256, 0, stream>>>(
+        x.data_ptr<scalar_t>(), n, flag);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+}
+
+template <typename T>
+void radius_impl(const at::Tensor& xa, const at::Tensor& xb, const std::vector<int64_t>& pa,
+                 const std::vector<int64_t>& pb, double r, int64_t k, int64_t max_edges,
+                 at::Tensor& src, at::Tensor& dst, at::Tensor& dist) {
+  constexpr bool kTc = std::is_same<T, float>::value;
+  cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  const int64_t B = static_cast<int64_t>(pa.size()) - 1;
+  const int64_t NA = xa.size(0);
+  const int64_t NB = xb.size(0);
+  const int64_t D = xa.size(1);
+  const auto dev = xa.device();
+  const auto lopt = xa.options().dtype(at::kLong);
+
+  // meta: pa | pb | blk | slot | tc (each B+1)
+  std::vector<int64_t> meta(5 * (B + 1), 0);
+  int64_t* m_pa = meta.data();
+  int64_t* m_pb = m_pa + (B + 1);
+  int64_t* m_blk = m_pb + (B + 1);
+  int64_t* m_slot = m_blk + (B + 1);
+  int64_t* m_tc = m_slot + (B + 1);
+  int64_t max_nb = 0;
+  for (int64_t b = 0; b <= B; ++b) {
+    m_pa[b] = pa[b];
+    m_pb[b] = pb[b];
+  }
+  for (int64_t b = 0; b < B; ++b) {
+    const int64_t na = pa[b + 1] - pa[b];
+    const int64_t nb = pb[b + 1] - pb[b];
+    max_nb = std::max(max_nb, nb);
+    const int64_t tc = kTc ? ceil_div(nb, kRTN) : 1;
+    const int64_t tr = kTc ? ceil_div(na, kRTM) : 0;
+    m_tc[b] = tc;
+    m_blk[b + 1] = m_blk[b] + tr * tc;
+    m_slot[b + 1] = m_slot[b] + na * tc;
+  }
+  const int64_t total_blocks = m_blk[B];
+  const int64_t num_slots = m_slot[B];
+  TORCH_CHECK(total_blocks < (int64_t{1} << 31), "radius_edges: too many tiles");
+  at::Tensor meta_h = at::empty({static_cast<int64_t>(meta.size())}, at::kLong);
+  std::copy(meta.begin(), meta.end(), meta_h.data_ptr<int64_t>());
+  at::Tensor meta_d = meta_h.to(dev);
+  RadiusMeta M;
+  M.pa = meta_d.data_ptr<int64_t>();
+  M.pb = M.pa + (B + 1);
+  M.blk = M.pb + (B + 1);
+  M.slot = M.blk + (B + 1);
+  M.tc = M.slot + (B + 1);
+  M.B = B;
+
+  const T r2 = static_cast<T>(r * r);
+  at::Tensor info = at::zeros({3}, lopt);  // total, non-finite xa, non-finite xb
+  launch_nonfinite(xa, info.data_ptr<int64_t>() + 1, stream);
+  launch_nonfinite(xb, info.data_ptr<int64_t>() + 2, stream);
+
+  at::Tensor slot_counts = at::empty({num_slots}, xa.options().dtype(at::kInt));
+  at::Tensor slot_prefix = at::empty({num_slots}, xa.options().dtype(at::kInt));
+  at::Tensor hits = at::empty({NA}, lopt);
+  at::Tensor kept = at::empty({NA}, lopt);
+  at::Tensor incl;
+  at::Tensor sqa, sqb;
+  // Screen error bounds (see radius_edges.cuh): TF32 operand rounding + fp32 accumulation.
+  const float eps_tc =
+      static_cast<float>(1.5 * std::ldexp(1.0, -10) + static_cast<double>(D + 8) * std::ldexp(1.0, -23));
+  const float eps_acc = static_cast<float>(static_cast<double>(D + 8) * std::ldexp(1.0, -23));
+  const bool vec4 = (D % 4 == 0) && aligned16(xa.data_ptr()) && aligned16(xb.data_ptr());
+
+  if (NA > 0) {
+    if constexpr (kTc) {
+      sqa = at::empty({NA}, xa.options());
+      sqb = at::empty({std::max<int64_t>(NB, 1)}, xa.options());
+      sqnorm_kernel<<<grid_for(NA, 8), 256, 0, stream>>>(xa.data_ptr<float>(), NA, D,
+                                                         sqa.data_ptr<float>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      if (NB > 0) {
+        sqnorm_kernel<<<grid_for(NB, 8), 256, 0, stream>>>(xb.data_ptr<float>(), NB, D,
+                                                           sqb.data_ptr<float>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
+      if (total_blocks > 0) {
+        auto kfn = vec4 ? radius_tc_kernel<false, true> : radius_tc_kernel<false, false>;
+        C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                            static_cast<int>(kRadiusTcSmem)));
+        kfn<<<static_cast<unsigned>(total_blocks), 256, kRadiusTcSmem, stream>>>(
+            xa.data_ptr<float>(), xb.data_ptr<float>(), sqa.data_ptr<float>(),
+            sqb.data_ptr<float>(), M, D, r2, eps_tc, eps_acc, slot_counts.data_ptr<int>(),
+            nullptr, nullptr, nullptr, k, nullptr, nullptr, nullptr);
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
+    } else {
+      radius_scan_kernel<false, T><<<grid_for(NA, 8), 256, 0, stream>>>(
+          xa.data_ptr<T>(), NB > 0 ? xb.data_ptr<T>() : nullptr, M, NA, D, r2,
+          slot_counts.data_ptr<int>(), nullptr, nullptr, k, nullptr, nullptr, nullptr);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+    radius_row_kernel<<<grid_for(NA, 256), 256, 0, stream>>>(
+        slot_counts.data_ptr<int>(), slot_prefix.data_ptr<int>(), M, NA, k,
+        hits.data_ptr<int64_t>(), kept.data_ptr<int64_t>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    incl = at::cumsum(kept, 0);
+    info.narrow(0, 0, 1).copy_(incl.narrow(0, NA - 1, 1));
+  }
+  // The one synchronisation that sizes the output.
+  at::Tensor info_h = info.to(at::kCPU);
+  const int64_t* ih = info_h.data_ptr<int64_t>();
+  TORCH_CHECK_VALUE(ih[1] == 0, "radius_edges: xa contains non-finite values (NaN or inf)");
+  TORCH_CHECK_VALUE(ih[2] == 0, "radius_edges: xb contains non-finite values (NaN or inf)");
+  const int64_t total = ih[0];
+  TORCH_CHECK_VALUE(max_edges < 0 || total <= max_edges, "radius_edges would select ", total,
+                    " edges, more than max_edges=", max_edges);
+  src = at::empty({total}, lopt);
+  dst = at::empty({total}, lopt);
+  dist = at::empty({total}, xa.options());
+  if (total == 0) return;
+
+  if constexpr (kTc) {
+    if (total_blocks > 0) {
+      auto kfn = vec4 ? radius_tc_kernel<true, true> : radius_tc_kernel<true, false>;
+      C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                          static_cast<int>(kRadiusTcSmem)));
+      kfn<<<static_cast<unsigned>(total_blocks), 256, kRadiusTcSmem, stream>>>(
+          xa.data_ptr<float>(), xb.data_ptr<float>(), sqa.data_ptr<float>(),
+          sqb.data_ptr<float>(), M, D, r2, eps_tc, eps_acc, nullptr,
+          slot_prefix.data_ptr<int>(), hits.data_ptr<int64_t>(), incl.data_ptr<int64_t>(), k,
+          src.data_ptr<int64_t>(), dst.data_ptr<int64_t>(), dist.data_ptr<float>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+  } else {
+    radius_scan_kernel<true, T><<<grid_for(NA, 8), 256, 0, stream>>>(
+        xa.data_ptr<T>(), xb.data_ptr<T>(), M, NA, D, r2, nullptr, hits.data_ptr<int64_t>(),
+        incl.data_ptr<int64_t>(), k, src.data_ptr<int64_t>(), dst.data_ptr<int64_t>(),
+        dist.data_ptr<T>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (k > 0 && max_nb > 0) {
+    // Rows with more than k hits: per-row selection (persistent grid, one scratch row of
+    // max_nb keys per block, at most ~64 MiB of scratch).
+    const int sms = at::cuda::getCurrentDeviceProperties()->multiProcessorCount;
+    int64_t G = std::min<int64_t>(NA, 2 * static_cast<int64_t>(sms));
+    G = std::min<int64_t>(G, std::max<int64_t>(1, (int64_t{64} << 20) / (max_nb * 8)));
+    at::Tensor scratch = at::empty({G * max_nb}, lopt);
+    radius_select_kernel<T><<<static_cast<unsigned>(G), 256, 0, stream>>>(
+        xa.data_ptr<T>(), xb.data_ptr<T>(), M, NA, D, r2, hits.data_ptr<int64_t>(),
+        incl.data_ptr<int64_t>(), k, reinterpret_cast<uint64_t*>(scratch.data_ptr<int64_t>()),
+        max_nb, src.data_ptr<int64_t>(), dst.data_ptr<int64_t>(), dist.data_ptr<T>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> radius_edges_cuda(
+    const at::Tensor& xa_in, const at::Tensor& xb_in, const at::Tensor& ptr_a,
+    const at::Tensor& ptr_b, double r, int64_t max_neighbors, int64_t max_edges) {
+  check_feature_tensor(xa_in, "xa", 2, 2);
+  check_feature_tensor(xb_in, "xb", 2, 2);
+  check_cuda_tensor(xa_in, "xa");
+  check_same_device(xa_in, "xa", xb_in, "xb");
+  TORCH_CHECK_TYPE(xa_in.scalar_type() == xb_in.scalar_type(),
+                   "xa and xb must have the same dtype, got ", xa_in.scalar_type(), " and ",
+                   xb_in.scalar_type());
+  TORCH_CHECK_VALUE(xa_in.size(1) == xb_in.size(1), "xa and xb must have the same number of ",
+                    "columns D, got ", xa_in.size(1), " and ", xb_in.size(1));
+  TORCH_CHECK_VALUE(r >= 0, "r must be >= 0 and not NaN, got r=", r);
+  TORCH_CHECK_VALUE(max_neighbors >= -1, "max_neighbors must be >= 0 (or -1 for None), got ",
+                    max_neighbors);
+  TORCH_CHECK_VALUE(max_edges >= -1, "max_edges must be >= 0 (or -1 for None), got ", max_edges);
+  c10::cuda::CUDAGuard guard(xa_in.device());
+  const std::vector<int64_t> pa = host_offsets(ptr_a, "ptr_a");
+  const std::vector<int64_t> pb = host_offsets(ptr_b, "ptr_b");
+  TORCH_CHECK_VALUE(pa.size() == pb.size(), "ptr_a and ptr_b must have the same length (B+1), ",
+                    "got ", pa.size(), " and ", pb.size());
+  check_offsets(pa, "ptr_a", xa_in.size(0), "xa");
+  check_offsets(pb, "ptr_b", xb_in.size(0), "xb");
+
+  const bool is_double = xa_in.scalar_type() == at::kDouble;
+  const auto ct = is_double ? at::kDouble : at::kFloat;
+  at::Tensor xa = xa_in.to(ct).contiguous();
+  at::Tensor xb = xb_in.to(ct).contiguous();
+  at::Tensor src, dst, dist;
+  if (is_double)
+    radius_impl<double>(xa, xb, pa, pb, r, max_neighbors, max_edges, src, dst, dist);
+  else
+    radius_impl<float>(xa, xb, pa, pb, r, max_neighbors, max_edges, src, dst, dist);
+  if (dist.scalar_type() != xa_in.scalar_type()) dist = dist.to(xa_in.scalar_type());
+  return {src, dst, dist};
+}
+
+std::tuple<at::Tensor, at::Tensor> radius_edges_backward_cuda(
+    const at::Tensor& grad_in, const at::Tensor& xa_in, const at::Tensor& xb_in,
+    const at::Tensor& src_in, const at::Tensor& dst_in, const at::Tensor& dist_in) {
+  check_feature_tensor(grad_in, "grad_dist", 1, 1);
+  check_feature_tensor(xa_in, "xa", 2, 2);
+  check_feature_tensor(xb_in, "xb", 2, 2);
+  check_feature_tensor(dist_in, "dist", 1, 1);
+  check_cuda_tensor(xa_in, "xa");
+  check_same_device(xa_in, "xa", xb_in, "xb");
+  check_same_device(xa_in, "xa", grad_in, "grad_dist");
+  check_same_device(xa_in, "xa", src_in, "src");
+  check_same_device(xa_in, "xa", dst_in, "dst");
+  check_same_device(xa_in, "xa", dist_in, "dist");
+  const auto st = xa_in.scalar_type();
+  TORCH_CHECK_TYPE(xb_in.scalar_type() == st && grad_in.scalar_type() == st &&
+                       dist_in.scalar_type() == st,
+                   "grad_dist, xa, xb and dist must have the same dtype");
+  TORCH_CHECK_TYPE(src_in.scalar_type() == at::kLong && dst_in.scalar_type() == at::kLong,
+                   "src and dst must be int64");
+  TORCH_CHECK_VALUE(xa_in.size(1) == xb_in.size(1), "xa and xb must have the same D");
+  const int64_t E = src_in.numel();
+  TORCH_CHECK_VALUE(src_in.dim() == 1 && dst_in.numel() == E && dist_in.numel() == E &&
+                        grad_in.numel() == E,
+                    "src, dst, dist and grad_dist must be 1-D of the same length, got ",
+                    src_in.sizes(), ", ", dst_in.sizes(), ", ", dist_in.sizes(), ", ",
+                    grad_in.sizes());
+  c10::cuda::CUDAGuard guard(xa_in.device());
+  cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  auto g = grad_in.contiguous();
+  auto xa = xa_in.contiguous();
+  auto xb = xb_in.contiguous();
+  auto src = src_in.contiguous();
+  auto dst = dst_in.contiguous();
+  auto dist = dist_in.contiguous();
+  const int64_t NA = xa.size(0), NB = xb.size(0), D = xa.size(1);
+  if (E == 0 || D == 0) return {at::zeros_like(xa), at::zeros_like(xb)};
+  auto gxa = at::empty_like(xa);
+  auto gxb = at::empty_like(xb);
+  auto sorted = at::sort(dst, /*stable=*/true, /*dim=*/0, /*descending=*/false);
+  at::Tensor sorted_dst = std::get<0>(sorted).contiguous();
+  at::Tensor order = std::get<1>(sorted).contiguous();
+  ESWN_DISPATCH_FEATURES(st, "radius_edges_backward_cuda", [&] {
+    if (NA > 0) {
+      radius_backward_xa_kernel<scalar_t><<<grid_for(NA, 8), 256, 0, stream>>>(
+          g.data_ptr<scalar_t>(), xa.data_ptr<scalar_t>(), xb.data_ptr<scalar_t>(),
+          src.data_ptr<int64_t>(), dst.data_ptr<int64_t>(), dist.data_ptr<scalar_t>(),
+          gxa.data_ptr<scalar_t>(), NA, NB, E, D);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+    if (NB > 0) {
+      radius_backward_xb_kernel<scalar_t><<<grid_for(NB, 8), 256, 0, stream>>>(
+          g.data_ptr<scalar_t>(), xa.data_ptr<scalar_t>(), xb.data_ptr<scalar_t>(),
+          src.data_ptr<int64_t>(), sorted_dst.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
+          dist.data_ptr<scalar_t>(), gxb.data_ptr<scalar_t>(), NA, NB, E, D);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+  });
+  return {gxa, gxb};
+}
+
+}  // namespace
+}  // namespace cuda
+
+TORCH_LIBRARY_IMPL(eswn_ops, CUDA, m) {
+  m.impl("radius_edges", &cuda::radius_edges_cuda);
+  m.impl("radius_edges_backward", &cuda::radius_edges_backward_cuda);
+}
+
+}  // namespace eswn_ops

@@ -1,0 +1,739 @@
+"""Triton kernels of the fused feature-weaving layer (see eswn_ops/triton/weave.py).
+
+Notation (one stream; stream A: own nodes = A-nodes grouped by row_ptr, "other" node of an
+edge = dst; stream B: own = B-nodes grouped by col_ptr/col_perm, other = src):
+
+    z[e] = [ own-node part (CN) | edge part x1 (CE) | other part (CO) ]   (CIN = CN+CE+CO)
+    MODE 0 (first layer): own = f_own[node] (CN = D), x1 = dist (CE = 1), other = f_oth[oth]
+    MODE 1 (cross mean):  CN = 0, x1 = g_own_prev (CE = C), other = mean node table[oth]
+    MODE 2 (transpose):   CN = 0, x1 = g_own_prev, other = g_oth_prev[e] (edge level)
+
+Node-level terms are computed once per node: the other part's projections P1 = W1o f,
+P2 = W2o f (node kernel, gathered per edge), the own part's projections and W2h h (inside the
+segment program of that node). Per edge only the x1 (and, for transpose, x2) matvecs remain.
+
+Every program owns NPP consecutive nodes of one stream (programs [0, PA) stream A, the rest
+stream B), walks them in order and their rows in segment order, BLOCK_R rows at a time. All
+reductions across programs go through per-program partial buffers reduced in a fixed order
+by a second kernel: no atomics, results bit-identical run to run.
+"""
+from __future__ import annotations
+
+import triton
+import triton.language as tl
+
+from eswn_ops.triton._utils import argmax_merge, seg_bounds, seg_rows
+
+
+@triton.jit
+def _mm(a, b, IS_F64: tl.constexpr):
+    """a (M, K) @ b (K, N): tl.dot without TF32 for fp32; a broadcast multiply-sum for fp64."""
+    if IS_F64:
+        r = tl.sum(a[:, :, None] * b[None, :, :], axis=1)
+    else:
+        r = tl.dot(a, b, input_precision="ieee")
+    return r
+
+
+@triton.jit
+def _sqrt(x, IS_F64: tl.constexpr):
+    """Correctly rounded sqrt (fp64 sqrt is always IEEE; fp32 needs sqrt_rn)."""
+    if IS_F64:
+        r = tl.sqrt(x)
+    else:
+        r = tl.sqrt_rn(x)
+    return r
+
+
+@triton.jit
+def _node_range(pl, i, NPP, S, ptr_p, E):
+    """Node index (clamped), validity and [start, end) of the i-th node of program pl."""
+    node = pl * NPP + i
+    valid = node < S
+    nd = tl.minimum(node, S - 1).to(tl.int64)
+    start, end = seg_bounds(ptr_p, nd, E)
+    end = tl.where(valid, end, start)
+    return nd, valid, start, end
+
+
+# ------------------------------------------------------------------------------------------
+# forward 1: node kernel (node features for MODE 1 = segment means; projections P1, P2 of the
+# "other" part of z for every node, used by the opposite stream)
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _node_fwd_body(pl, S, E, x_p, ptr_p, perm_p, F_p, P1_p, P2_p, w1_p, w2_p,
+                   NPP, CO, CIN, CMID, COUT, OFF_O,
+                   HAS_PERM: tl.constexpr, MODE: tl.constexpr, IS_F64: tl.constexpr,
+                   BR: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    W2S = CIN + CMID
+    ko = tl.arange(0, BO)
+    kom = ko < CO
+    cmv = tl.arange(0, BM)
+    cmm = cmv < CMID
+    cc = tl.arange(0, BC)
+    ccm = cc < COUT
+    w1o = tl.load(w1_p + cmv[:, None] * CIN + OFF_O + ko[None, :],
+                  mask=cmm[:, None] & kom[None, :], other=0.0).to(ACC)
+    w2o = tl.load(w2_p + cc[:, None] * W2S + OFF_O + ko[None, :],
+                  mask=ccm[:, None] & kom[None, :], other=0.0).to(ACC)
+    for i in range(0, NPP):
+        nd, valid, start, end = _node_range(pl, i, NPP, S, ptr_p, E)
+        if MODE == 1:
+            acc = tl.zeros([BR, BO], ACC)
+            for p in range(start, end, BR):
+                pos = p + tl.arange(0, BR)
+                row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+                acc += tl.load(x_p + row[:, None] * CO + ko[None, :],
+                               mask=pm[:, None] & kom[None, :], other=0.0).to(ACC)
+            f = tl.sum(acc, axis=0) / tl.maximum(end - start, 1).to(ACC)
+            tl.store(F_p + nd * CO + ko, f.to(F_p.dtype.element_ty), mask=kom & valid)
+        else:
+            f = tl.load(F_p + nd * CO + ko, mask=kom, other=0.0).to(ACC)
+        p1 = tl.sum(w1o * f[None, :], axis=1)
+        p2 = tl.sum(w2o * f[None, :], axis=1)
+        tl.store(P1_p + nd * CMID + cmv, p1, mask=cmm & valid)
+        tl.store(P2_p + nd * COUT + cc, p2, mask=ccm & valid)
+
+
+@triton.jit
+def node_fwd_kernel(xa_p, xb_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, P1A_p, P2A_p, P1B_p, P2B_p,
+                    w1_p, w2_p, E, NA, NB, QA, NPP, CO, CIN, CMID, COUT, OFF_O,
+                    MODE: tl.constexpr, IS_F64: tl.constexpr, BR: tl.constexpr,
+                    BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
+    pid = tl.program_id(0)
+    if pid < QA:
+        _node_fwd_body(pid, NA, E, xa_p, ptr_a, ptr_a, FA_p, P1A_p, P2A_p, w1_p, w2_p,
+                       NPP, CO, CIN, CMID, COUT, OFF_O, False, MODE, IS_F64, BR, BO, BM, BC)
+    else:
+        _node_fwd_body(pid - QA, NB, E, xb_p, ptr_b, perm_b, FB_p, P1B_p, P2B_p, w1_p, w2_p,
+                       NPP, CO, CIN, CMID, COUT, OFF_O, True, MODE, IS_F64, BR, BO, BM, BC)
+
+
+# ------------------------------------------------------------------------------------------
+# shared pieces of the segment kernels
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _load_t(w_p, rows, rmask, ks, kmask, stride, off, ACC: tl.constexpr):
+    """(K, R) tile: T[k, r] = W[rows[r], off + ks[k]]."""
+    return tl.load(w_p + rows[None, :] * stride + off + ks[:, None],
+                   mask=kmask[:, None] & rmask[None, :], other=0.0).to(ACC)
+
+
+@triton.jit
+def _load_m(w_p, rows, rmask, ks, kmask, stride, off, ACC: tl.constexpr):
+    """(R, K) tile: M[r, k] = W[rows[r], off + ks[k]]."""
+    return tl.load(w_p + rows[:, None] * stride + off + ks[None, :],
+                   mask=rmask[:, None] & kmask[None, :], other=0.0).to(ACC)
+
+
+@triton.jit
+def _load_rows(x_p, oth_p, F_oth_p, row, pm, ke, kem, ko, kom, CE, CO,
+               MODE: tl.constexpr, ACC: tl.constexpr):
+    """x1 tile (BR, BE) and u tile (BR, BO): u = F_oth[oth[row]] (MODE 0/1) or x2[row]."""
+    x = tl.load(x_p + row[:, None] * CE + ke[None, :], mask=pm[:, None] & kem[None, :],
+                other=0.0).to(ACC)
+    if MODE == 2:
+        u = tl.load(F_oth_p + row[:, None] * CO + ko[None, :],
+                    mask=pm[:, None] & kom[None, :], other=0.0).to(ACC)
+    else:
+        o = tl.load(oth_p + row, mask=pm, other=0).to(tl.int64)
+        u = tl.load(F_oth_p + o[:, None] * CO + ko[None, :],
+                    mask=pm[:, None] & kom[None, :], other=0.0).to(ACC)
+    return x, u
+
+
+# ------------------------------------------------------------------------------------------
+# forward 2: segment kernel (h = segment max of phi1(z), arg; v = phi2; BN partial stats)
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_p, P2_p,
+                  H_p, ARG_p, v_p, part_p, w1_p, b1_p, w2_p, b2_p,
+                  NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+                  HAS_PERM: tl.constexpr, MODE: tl.constexpr, STATS: tl.constexpr,
+                  IS_F64: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr,
+                  BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    W2S = CIN + CMID
+    ke = tl.arange(0, BE)
+    kem = ke < CE
+    ko = tl.arange(0, BO)
+    kom = ko < CO
+    cmv = tl.arange(0, BM)
+    cmm = cmv < CMID
+    cc = tl.arange(0, BC)
+    ccm = cc < COUT
+    w1eT = _load_t(w1_p, cmv, cmm, ke, kem, CIN, OFF_E, ACC)     # (BE, BM)
+    w2eT = _load_t(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)      # (BE, BC)
+    w2h = _load_m(w2_p, cc, ccm, cmv, cmm, W2S, CIN, ACC)        # (BC, BM)
+    b1 = tl.load(b1_p + cmv, mask=cmm, other=0.0).to(ACC)
+    b2 = tl.load(b2_p + cc, mask=ccm, other=0.0).to(ACC)
+    if MODE == 2:
+        w1oT = _load_t(w1_p, cmv, cmm, ko, kom, CIN, OFF_O, ACC)  # (BO, BM)
+        w2oT = _load_t(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)   # (BO, BC)
+    if MODE == 0:
+        w1n = _load_m(w1_p, cmv, cmm, ko, kom, CIN, 0, ACC)       # (BM, BO) own cols
+        w2n = _load_m(w2_p, cc, ccm, ko, kom, W2S, 0, ACC)        # (BC, BO)
+    cnt = tl.zeros([BC], ACC)
+    mean = tl.zeros([BC], ACC)
+    m2 = tl.zeros([BC], ACC)
+    for i in range(0, NPP):
+        nd, valid, start, end = _node_range(pl, i, NPP, S, ptr_p, E)
+        c1 = b1
+        c2 = b2
+        if MODE == 0:
+            f = tl.load(F_own_p + nd * CO + ko, mask=kom, other=0.0).to(ACC)
+            c1 = c1 + tl.sum(w1n * f[None, :], axis=1)
+            c2 = c2 + tl.sum(w2n * f[None, :], axis=1)
+        # pass 1: running argmax of y1 = W1 z + b1 over the segment
+        best = tl.full([BM], float("-inf"), ACC)
+        bnan = tl.zeros([BM], tl.int32)
+        bpos = tl.full([BM], -1, tl.int64)
+        for p in range(start, end, BR):
+            pos = p + tl.arange(0, BR)
+            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+            x = tl.load(x1_p + row[:, None] * CE + ke[None, :],
+                        mask=pm[:, None] & kem[None, :], other=0.0).to(ACC)
+            y = _mm(x, w1eT, IS_F64) + c1[None, :]
+            if MODE == 2:
+                x2 = tl.load(x2_p + row[:, None] * CO + ko[None, :],
+                             mask=pm[:, None] & kom[None, :], other=0.0).to(ACC)
+                y += _mm(x2, w1oT, IS_F64)
+            else:
+                o = tl.load(oth_p + row, mask=pm, other=0).to(tl.int64)
+                y += tl.load(P1_p + o[:, None] * CMID + cmv[None, :],
+                             mask=pm[:, None] & cmm[None, :], other=0.0).to(ACC)
+            best, bnan, bpos = argmax_merge(y, pm[:, None] & cmm[None, :], pos, best, bnan,
+                                            bpos)
+        has = bpos >= 0
+        h = tl.where(has, tl.where(bnan > 0, float("nan"), best), 0.0)
+        tl.store(H_p + nd * CMID + cmv, h.to(H_p.dtype.element_ty), mask=cmm & valid)
+        tl.store(ARG_p + nd * CMID + cmv, tl.where(has, bpos, -1).to(tl.int32),
+                 mask=cmm & valid)
+        hq = tl.sum(w2h * h[None, :], axis=1) + c2
+        # pass 2 (rows cache-hot): v = W2 [z, h] + b2, BN partial statistics
+        for p in range(start, end, BR):
+            pos = p + tl.arange(0, BR)
+            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+            x = tl.load(x1_p + row[:, None] * CE + ke[None, :],
+                        mask=pm[:, None] & kem[None, :], other=0.0).to(ACC)
+            v = _mm(x, w2eT, IS_F64) + hq[None, :]
+            if MODE == 2:
+                x2 = tl.load(x2_p + row[:, None] * CO + ko[None, :],
+                             mask=pm[:, None] & kom[None, :], other=0.0).to(ACC)
+                v += _mm(x2, w2oT, IS_F64)
+            else:
+                o = tl.load(oth_p + row, mask=pm, other=0).to(tl.int64)
+                v += tl.load(P2_p + o[:, None] * COUT + cc[None, :],
+                             mask=pm[:, None] & ccm[None, :], other=0.0).to(ACC)
+            vm = pm[:, None] & ccm[None, :]
+            tl.store(v_p + row[:, None] * COUT + cc[None, :], v.to(v_p.dtype.element_ty),
+                     mask=vm)
+            if STATS:
+                # tile mean / M2, merged into the program's running ones (Chan et al.)
+                nt = tl.sum(pm.to(ACC), axis=0)
+                mt = tl.sum(tl.where(vm, v, 0.0), axis=0) / tl.maximum(nt, 1.0)
+                d = tl.where(vm, v - mt[None, :], 0.0)
+                m2t = tl.sum(d * d, axis=0)
+                ntot = cnt + nt
+                delta = mt - mean
+                frac = nt / tl.maximum(ntot, 1.0)
+                mean = mean + delta * frac
+                m2 = m2 + m2t + delta * delta * cnt * frac
+                cnt = ntot
+    if STATS:
+        base = part_p + prow * 3 * BC
+        tl.store(base + cc, cnt)
+        tl.store(base + BC + cc, mean)
+        tl.store(base + 2 * BC + cc, m2)
+
+
+@triton.jit
+def seg_fwd_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p,
+                   P1A_p, P2A_p, P1B_p, P2B_p, HA_p, ARGA_p, HB_p, ARGB_p, ga_p, gb_p, part_p,
+                   w1_p, b1_p, w2_p, b2_p, E, NA, NB, PA, NPP, CE, CO, CIN, CMID, COUT,
+                   OFF_E, OFF_O, MODE: tl.constexpr, STATS: tl.constexpr,
+                   IS_F64: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr,
+                   BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
+    pid = tl.program_id(0)
+    if pid < PA:
+        _seg_fwd_body(pid, pid, NA, E, x1a_p, x1b_p, dst_p, ptr_a, ptr_a, FA_p, P1B_p, P2B_p,
+                      HA_p, ARGA_p, ga_p, part_p, w1_p, b1_p, w2_p, b2_p,
+                      NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+                      False, MODE, STATS, IS_F64, BR, BE, BO, BM, BC)
+    else:
+        _seg_fwd_body(pid - PA, pid, NB, E, x1b_p, x1a_p, src_p, ptr_b, perm_b, FB_p,
+                      P1A_p, P2A_p, HB_p, ARGB_p, gb_p, part_p, w1_p, b1_p, w2_p, b2_p,
+                      NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+                      True, MODE, STATS, IS_F64, BR, BE, BO, BM, BC)
+
+
+# ------------------------------------------------------------------------------------------
+# forward 3: BN statistics (fixed-order reduction of the partials), running-stat update
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _bn_stats_one(part_p, p0, P, stat_p, rm_p, rv_p, nbt_p, COUT, eps: tl.constexpr,
+                  momentum: tl.constexpr, TRAIN: tl.constexpr, UPDATE: tl.constexpr, MOM_NONE: tl.constexpr,
+                  IS_F64: tl.constexpr, BP: tl.constexpr, BC: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    cc = tl.arange(0, BC)
+    ccm = cc < COUT
+    # python floats would become fp32 constants: build them in ACC
+    epsv = tl.full([BC], eps, ACC)
+    one = tl.full([BC], 1.0, ACC)
+    if TRAIN:
+        ntot = tl.zeros([BC], ACC)
+        stot = tl.zeros([BC], ACC)
+        for q in range(0, P, BP):
+            pp = q + tl.arange(0, BP)
+            m = (pp < P)[:, None] & (cc[None, :] < BC)
+            base = part_p + (p0 + pp)[:, None] * 3 * BC + cc[None, :]
+            n = tl.load(base, mask=m, other=0.0)
+            mu = tl.load(base + BC, mask=m, other=0.0)
+            ntot += tl.sum(n, axis=0)
+            stot += tl.sum(n * mu, axis=0)
+        gmean = stot / tl.maximum(ntot, 1.0)
+        m2 = tl.zeros([BC], ACC)
+        for q in range(0, P, BP):
+            pp = q + tl.arange(0, BP)
+            m = (pp < P)[:, None] & (cc[None, :] < BC)
+            base = part_p + (p0 + pp)[:, None] * 3 * BC + cc[None, :]
+            n = tl.load(base, mask=m, other=0.0)
+            mu = tl.load(base + BC, mask=m, other=0.0)
+            mm = tl.load(base + 2 * BC, mask=m, other=0.0)
+            d = mu - gmean[None, :]
+            m2 += tl.sum(mm + n * d * d, axis=0)
+        var = m2 / tl.maximum(ntot, 1.0)
+        invstd = one / _sqrt(var + epsv, IS_F64)
+        if UPDATE:
+            nb = tl.load(nbt_p) + 1
+            tl.store(nbt_p, nb)
+            if MOM_NONE:
+                fac = one / nb.to(ACC)
+            else:
+                fac = tl.full([BC], momentum, ACC)
+            unb = m2 / tl.maximum(ntot - 1.0, 1.0)
+            rm = tl.load(rm_p + cc, mask=ccm, other=0.0).to(ACC)
+            rv = tl.load(rv_p + cc, mask=ccm, other=0.0).to(ACC)
+            tl.store(rm_p + cc, (fac * gmean + (one - fac) * rm).to(rm_p.dtype.element_ty),
+                     mask=ccm)
+            tl.store(rv_p + cc, (fac * unb + (one - fac) * rv).to(rv_p.dtype.element_ty),
+                     mask=ccm)
+    else:
+        gmean = tl.load(rm_p + cc, mask=ccm, other=0.0).to(ACC)
+        rv = tl.load(rv_p + cc, mask=ccm, other=1.0).to(ACC)
+        invstd = one / _sqrt(rv + epsv, IS_F64)
+    tl.store(stat_p + cc, gmean)
+    tl.store(stat_p + BC + cc, invstd)
+
+
+@triton.jit
+def bn_stats_kernel(part_p, PA, PB, stat_p, rma_p, rva_p, nbta_p, rmb_p, rvb_p, nbtb_p, COUT,
+                    eps_a: tl.constexpr, eps_b: tl.constexpr, mom_a: tl.constexpr,
+                    mom_b: tl.constexpr, TRAIN: tl.constexpr, UPDATE: tl.constexpr,
+                    MOMN_A: tl.constexpr, MOMN_B: tl.constexpr, IS_F64: tl.constexpr,
+                    BP: tl.constexpr, BC: tl.constexpr):
+    _bn_stats_one(part_p, 0, PA, stat_p, rma_p, rva_p, nbta_p, COUT, eps_a, mom_a,
+                  TRAIN, UPDATE, MOMN_A, IS_F64, BP, BC)
+    _bn_stats_one(part_p, PA, PB, stat_p + 2 * BC, rmb_p, rvb_p, nbtb_p, COUT, eps_b, mom_b,
+                  TRAIN, UPDATE, MOMN_B, IS_F64, BP, BC)
+
+
+# ------------------------------------------------------------------------------------------
+# forward 4: g = PReLU(BN(v)), in place
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _bn_apply_one(g_p, stat_p, w_p, b_p, pw_p, pb, E, COUT, IS_F64: tl.constexpr,
+                  BLOCK_E: tl.constexpr, BC: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    rows = pb.to(tl.int64) * BLOCK_E + tl.arange(0, BLOCK_E)
+    cc = tl.arange(0, BC)
+    ccm = cc < COUT
+    m = (rows < E)[:, None] & ccm[None, :]
+    v = tl.load(g_p + rows[:, None] * COUT + cc[None, :], mask=m, other=0.0).to(ACC)
+    mu = tl.load(stat_p + cc)
+    inv = tl.load(stat_p + BC + cc)
+    w = tl.load(w_p + cc, mask=ccm, other=0.0).to(ACC)
+    b = tl.load(b_p + cc, mask=ccm, other=0.0).to(ACC)
+    a = tl.load(pw_p).to(ACC)
+    o = (v - mu[None, :]) * inv[None, :] * w[None, :] + b[None, :]
+    g = tl.where(o > 0, o, a * o)
+    tl.store(g_p + rows[:, None] * COUT + cc[None, :], g.to(g_p.dtype.element_ty), mask=m)
+
+
+@triton.jit
+def bn_apply_kernel(ga_p, gb_p, stat_p, bnwa_p, bnba_p, bnwb_p, bnbb_p, pw_p, E, COUT,
+                    IS_F64: tl.constexpr, BLOCK_E: tl.constexpr, BC: tl.constexpr):
+    pb = tl.program_id(0)
+    if tl.program_id(1) == 0:
+        _bn_apply_one(ga_p, stat_p, bnwa_p, bnba_p, pw_p, pb, E, COUT, IS_F64, BLOCK_E, BC)
+    else:
+        _bn_apply_one(gb_p, stat_p + 2 * BC, bnwb_p, bnbb_p, pw_p, pb, E, COUT, IS_F64,
+                      BLOCK_E, BC)
+
+
+# ------------------------------------------------------------------------------------------
+# backward 1: recompute v, BN/PReLU backward statistics (per node and per program)
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _recompute_v(x, u, w2eT, w2oT, hq, IS_F64: tl.constexpr):
+    return _mm(x, w2eT, IS_F64) + _mm(u, w2oT, IS_F64) + hq[None, :]
+
+
+@triton.jit
+def _seg_b1_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H_p, dg_p,
+                 stat_p, bnw_p, bnb_p, pw_p, ND_p, part_p, w2_p, b2_p,
+                 NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+                 HAS_PERM: tl.constexpr, MODE: tl.constexpr, IS_F64: tl.constexpr,
+                 BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
+                 BC: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    W2S = CIN + CMID
+    ke = tl.arange(0, BE)
+    kem = ke < CE
+    ko = tl.arange(0, BO)
+    kom = ko < CO
+    cmv = tl.arange(0, BM)
+    cmm = cmv < CMID
+    cc = tl.arange(0, BC)
+    ccm = cc < COUT
+    w2eT = _load_t(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)
+    w2oT = _load_t(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)
+    w2h = _load_m(w2_p, cc, ccm, cmv, cmm, W2S, CIN, ACC)
+    b2 = tl.load(b2_p + cc, mask=ccm, other=0.0).to(ACC)
+    if MODE == 0:
+        w2n = _load_m(w2_p, cc, ccm, ko, kom, W2S, 0, ACC)
+    mu = tl.load(stat_p + cc)
+    inv = tl.load(stat_p + BC + cc)
+    bw = tl.load(bnw_p + cc, mask=ccm, other=0.0).to(ACC)
+    bb = tl.load(bnb_p + cc, mask=ccm, other=0.0).to(ACC)
+    a = tl.load(pw_p).to(ACC)
+    psd = tl.zeros([BC], ACC)
+    psdv = tl.zeros([BC], ACC)
+    ppr = tl.zeros([BC], ACC)
+    for i in range(0, NPP):
+        nd, valid, start, end = _node_range(pl, i, NPP, S, ptr_p, E)
+        h = tl.load(H_p + nd * CMID + cmv, mask=cmm, other=0.0).to(ACC)
+        hq = tl.sum(w2h * h[None, :], axis=1) + b2
+        if MODE == 0:
+            f = tl.load(F_own_p + nd * CO + ko, mask=kom, other=0.0).to(ACC)
+            hq += tl.sum(w2n * f[None, :], axis=1)
+        sd = tl.zeros([BC], ACC)
+        sv = tl.zeros([BC], ACC)
+        for p in range(start, end, BR):
+            pos = p + tl.arange(0, BR)
+            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+            x, u = _load_rows(x1_p, oth_p, F_oth_p, row, pm, ke, kem, ko, kom, CE, CO,
+                              MODE, ACC)
+            v = _recompute_v(x, u, w2eT, w2oT, hq, IS_F64)
+            vm = pm[:, None] & ccm[None, :]
+            dg = tl.load(dg_p + row[:, None] * COUT + cc[None, :], mask=vm,
+                         other=0.0).to(ACC)
+            vh = tl.where(vm, (v - mu[None, :]) * inv[None, :], 0.0)
+            o = vh * bw[None, :] + bb[None, :]
+            pos_o = o > 0
+            do = tl.where(pos_o, dg, a * dg)
+            sd += tl.sum(do, axis=0)
+            sv += tl.sum(vh, axis=0)
+            psdv += tl.sum(do * vh, axis=0)
+            ppr += tl.sum(tl.where(pos_o, 0.0, o * dg), axis=0)  # dg = 0 off the rows
+        tl.store(ND_p + nd * 2 * BC + cc, sd, mask=valid & (cc < BC))
+        tl.store(ND_p + nd * 2 * BC + BC + cc, sv, mask=valid & (cc < BC))
+        psd += sd
+    base = part_p + prow * 3 * BC
+    tl.store(base + cc, psd)
+    tl.store(base + BC + cc, psdv)
+    tl.store(base + 2 * BC + cc, ppr)
+
+
+@triton.jit
+def seg_b1_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, UA_p, UB_p,
+                  HA_p, HB_p,
+                  dga_p, dgb_p, stat_p, bnwa_p, bnba_p, bnwb_p, bnbb_p, pw_p, NDA_p, NDB_p,
+                  part_p, w2_p, b2_p, E, NA, NB, PA, NPP, CE, CO, CIN, CMID, COUT,
+                  OFF_E, OFF_O, MODE: tl.constexpr, IS_F64: tl.constexpr,
+                  BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
+                  BC: tl.constexpr):
+    pid = tl.program_id(0)
+    if pid < PA:
+        _seg_b1_body(pid, pid, NA, E, x1a_p, dst_p, ptr_a, ptr_a, FA_p,
+                     UA_p, HA_p, dga_p, stat_p, bnwa_p, bnba_p,
+                     pw_p, NDA_p, part_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT,
+                     OFF_E, OFF_O, False, MODE, IS_F64, BR, BE, BO, BM, BC)
+    else:
+        _seg_b1_body(pid - PA, pid, NB, E, x1b_p, src_p, ptr_b, perm_b, FB_p,
+                     UB_p, HB_p, dgb_p, stat_p + 2 * BC, bnwb_p,
+                     bnbb_p, pw_p, NDB_p, part_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT,
+                     OFF_E, OFF_O, True, MODE, IS_F64, BR, BE, BO, BM, BC)
+
+
+# ------------------------------------------------------------------------------------------
+# backward 2: BN-backward coefficients, dbn, dprelu (fixed-order reduction, one program)
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _bn_bwd_one(part_p, p0, P, stat_p, bnw_p, coef_p, gbn_p, E, COUT, TRAIN: tl.constexpr,
+                IS_F64: tl.constexpr, BP: tl.constexpr, BC: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    cc = tl.arange(0, BC)
+    ccm = cc < COUT
+    sd = tl.zeros([BC], ACC)
+    sdv = tl.zeros([BC], ACC)
+    spr = tl.zeros([BC], ACC)
+    for q in range(0, P, BP):
+        pp = q + tl.arange(0, BP)
+        m = (pp < P)[:, None] & (cc[None, :] < BC)
+        base = part_p + (p0 + pp)[:, None] * 3 * BC + cc[None, :]
+        sd += tl.sum(tl.load(base, mask=m, other=0.0), axis=0)
+        sdv += tl.sum(tl.load(base + BC, mask=m, other=0.0), axis=0)
+        spr += tl.sum(tl.load(base + 2 * BC, mask=m, other=0.0), axis=0)
+    inv = tl.load(stat_p + BC + cc)
+    w = tl.load(bnw_p + cc, mask=ccm, other=0.0).to(ACC)
+    k = w * inv
+    if TRAIN:
+        ne = tl.maximum(tl.zeros([BC], ACC) + E, 1.0)  # E may arrive as constexpr 1
+        am = sd / ne
+        bm = sdv / ne
+    else:
+        am = tl.zeros([BC], ACC)
+        bm = tl.zeros([BC], ACC)
+    tl.store(coef_p + cc, k)
+    tl.store(coef_p + BC + cc, am)
+    tl.store(coef_p + 2 * BC + cc, bm)
+    tl.store(gbn_p + cc, sdv.to(gbn_p.dtype.element_ty), mask=ccm)
+    tl.store(gbn_p + COUT + cc, sd.to(gbn_p.dtype.element_ty), mask=ccm)
+    return tl.sum(spr, axis=0)
+
+
+@triton.jit
+def bn_bwd_kernel(part_p, PA, PB, stat_p, bnwa_p, bnwb_p, coef_p, gbn_p, gpw_p, E, COUT,
+                  TRAIN: tl.constexpr, IS_F64: tl.constexpr, BP: tl.constexpr,
+                  BC: tl.constexpr):
+    pa = _bn_bwd_one(part_p, 0, PA, stat_p, bnwa_p, coef_p, gbn_p, E, COUT, TRAIN, IS_F64,
+                     BP, BC)
+    pb = _bn_bwd_one(part_p, PA, PB, stat_p + 2 * BC, bnwb_p, coef_p + 3 * BC,
+                     gbn_p + 2 * COUT, E, COUT, TRAIN, IS_F64, BP, BC)
+    tl.store(gpw_p, (pa + pb).to(gpw_p.dtype.element_ty))
+
+
+# ------------------------------------------------------------------------------------------
+# backward 3: main gradient pass (dz edge parts, other-part grads per edge, own-node grads,
+# per-program weight-gradient partials)
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _store_blk(p, acc, rows, rmask, ks, kmask, stride, off):
+    tl.store(p + rows[:, None] * stride + off + ks[None, :], acc,
+             mask=rmask[:, None] & kmask[None, :])
+
+
+@triton.jit
+def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H_p, ARG_p,
+                 dg_p, stat_p, coef_p, bnw_p, bnb_p, pw_p, ND_p, dx_p, du_p, dfo_p, part_p,
+                 w1_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+                 HAS_PERM: tl.constexpr, MODE: tl.constexpr, IS_F64: tl.constexpr,
+                 BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
+                 BC: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    W2S = CIN + CMID
+    ke = tl.arange(0, BE)
+    kem = ke < CE
+    ko = tl.arange(0, BO)
+    kom = ko < CO
+    cmv = tl.arange(0, BM)
+    cmm = cmv < CMID
+    cc = tl.arange(0, BC)
+    ccm = cc < COUT
+    w2eT = _load_t(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)   # (BE, BC)
+    w2oT = _load_t(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)   # (BO, BC)
+    w2e = _load_m(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)    # (BC, BE)
+    w2o = _load_m(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)    # (BC, BO)
+    w1e = _load_m(w1_p, cmv, cmm, ke, kem, CIN, OFF_E, ACC)   # (BM, BE)
+    w1o = _load_m(w1_p, cmv, cmm, ko, kom, CIN, OFF_O, ACC)   # (BM, BO)
+    w2h = _load_m(w2_p, cc, ccm, cmv, cmm, W2S, CIN, ACC)     # (BC, BM)
+    b2 = tl.load(b2_p + cc, mask=ccm, other=0.0).to(ACC)
+    if MODE == 0:
+        w1n = _load_m(w1_p, cmv, cmm, ko, kom, CIN, 0, ACC)   # (BM, BO)
+        w2n = _load_m(w2_p, cc, ccm, ko, kom, W2S, 0, ACC)    # (BC, BO)
+    mu = tl.load(stat_p + cc)
+    inv = tl.load(stat_p + BC + cc)
+    kk = tl.load(coef_p + cc)
+    am = tl.load(coef_p + BC + cc)
+    bm = tl.load(coef_p + 2 * BC + cc)
+    bw = tl.load(bnw_p + cc, mask=ccm, other=0.0).to(ACC)
+    bb = tl.load(bnb_p + cc, mask=ccm, other=0.0).to(ACC)
+    a = tl.load(pw_p).to(ACC)
+    gw1e = tl.zeros([BM, BE], ACC)
+    gw1o = tl.zeros([BM, BO], ACC)
+    gw2e = tl.zeros([BC, BE], ACC)
+    gw2o = tl.zeros([BC, BO], ACC)
+    gw2h = tl.zeros([BC, BM], ACC)
+    gw1n = tl.zeros([BM, BO], ACC)
+    gw2n = tl.zeros([BC, BO], ACC)
+    gb1 = tl.zeros([BM], ACC)
+    gb2 = tl.zeros([BC], ACC)
+    for i in range(0, NPP):
+        nd, valid, start, end = _node_range(pl, i, NPP, S, ptr_p, E)
+        h = tl.load(H_p + nd * CMID + cmv, mask=cmm, other=0.0).to(ACC)
+        ap = tl.load(ARG_p + nd * CMID + cmv, mask=cmm, other=-1).to(tl.int64)
+        ap = tl.where(valid, ap, -1)
+        hq = tl.sum(w2h * h[None, :], axis=1) + b2
+        if MODE == 0:
+            f = tl.load(F_own_p + nd * CO + ko, mask=kom, other=0.0).to(ACC)
+            hq += tl.sum(w2n * f[None, :], axis=1)
+        sd = tl.load(ND_p + nd * 2 * BC + cc)
+        sv = tl.load(ND_p + nd * 2 * BC + BC + cc)
+        cnt = (end - start).to(ACC)
+        # sum over the segment of dv = k (do - mean(do) - vhat mean(do vhat))
+        sn = tl.where(ccm & valid, kk * (sd - cnt * am - sv * bm), 0.0)
+        dh = tl.where(ap >= 0, tl.sum(w2h * sn[:, None], axis=0), 0.0)
+        gw2h += sn[:, None] * h[None, :]
+        gb2 += sn
+        gb1 += dh
+        if MODE == 0:
+            gw1n += dh[:, None] * f[None, :]
+            gw2n += sn[:, None] * f[None, :]
+            dfo = tl.sum(w1n * dh[:, None], axis=0) + tl.sum(w2n * sn[:, None], axis=0)
+            tl.store(dfo_p + nd * CO + ko, dfo.to(dfo_p.dtype.element_ty), mask=kom & valid)
+        for p in range(start, end, BR):
+            pos = p + tl.arange(0, BR)
+            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+            x, u = _load_rows(x1_p, oth_p, F_oth_p, row, pm, ke, kem, ko, kom, CE, CO,
+                              MODE, ACC)
+            v = _recompute_v(x, u, w2eT, w2oT, hq, IS_F64)
+            vm = pm[:, None] & ccm[None, :]
+            dg = tl.load(dg_p + row[:, None] * COUT + cc[None, :], mask=vm,
+                         other=0.0).to(ACC)
+            vh = (v - mu[None, :]) * inv[None, :]
+            o = vh * bw[None, :] + bb[None, :]
+            do = tl.where(o > 0, dg, a * dg)
+            dv = tl.where(vm, kk[None, :] * (do - am[None, :] - vh * bm[None, :]), 0.0)
+            hit = (pos[:, None] == ap[None, :]) & pm[:, None]
+            dy1 = tl.where(hit, dh[None, :], 0.0)
+            dx = _mm(dv, w2e, IS_F64) + _mm(dy1, w1e, IS_F64)
+            du = _mm(dv, w2o, IS_F64) + _mm(dy1, w1o, IS_F64)
+            tl.store(dx_p + row[:, None] * CE + ke[None, :], dx.to(dx_p.dtype.element_ty),
+                     mask=pm[:, None] & kem[None, :])
+            tl.store(du_p + row[:, None] * CO + ko[None, :], du.to(du_p.dtype.element_ty),
+                     mask=pm[:, None] & kom[None, :])
+            dvt = tl.trans(dv)
+            dyt = tl.trans(dy1)
+            gw2e += _mm(dvt, x, IS_F64)
+            gw2o += _mm(dvt, u, IS_F64)
+            gw1e += _mm(dyt, x, IS_F64)
+            gw1o += _mm(dyt, u, IS_F64)
+    # weight-gradient partials, flat layout [W1 (CMID, CIN) | b1 | W2 (COUT, W2S) | b2]
+    base = part_p + prow * (CMID * CIN + CMID + COUT * W2S + COUT)
+    _store_blk(base, gw1e, cmv, cmm, ke, kem, CIN, OFF_E)
+    _store_blk(base, gw1o, cmv, cmm, ko, kom, CIN, OFF_O)
+    tl.store(base + CMID * CIN + cmv, gb1, mask=cmm)
+    base2 = base + CMID * CIN + CMID
+    _store_blk(base2, gw2e, cc, ccm, ke, kem, W2S, OFF_E)
+    _store_blk(base2, gw2o, cc, ccm, ko, kom, W2S, OFF_O)
+    _store_blk(base2, gw2h, cc, ccm, cmv, cmm, W2S, CIN)
+    tl.store(base2 + COUT * W2S + cc, gb2, mask=ccm)
+    if MODE == 0:
+        _store_blk(base, gw1n, cmv, cmm, ko, kom, CIN, 0)
+        _store_blk(base2, gw2n, cc, ccm, ko, kom, W2S, 0)
+
+
+@triton.jit
+def seg_b2_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, UA_p, UB_p,
+                  HA_p, ARGA_p,
+                  HB_p, ARGB_p, dga_p, dgb_p, stat_p, coef_p, bnwa_p, bnba_p, bnwb_p, bnbb_p,
+                  pw_p, NDA_p, NDB_p, dxa_p, dxb_p, dua_p, dub_p, dfoa_p, dfob_p, part_p,
+                  w1_p, w2_p, b2_p, E, NA, NB, PA, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+                  MODE: tl.constexpr, IS_F64: tl.constexpr, BR: tl.constexpr,
+                  BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
+    pid = tl.program_id(0)
+    if pid < PA:
+        _seg_b2_body(pid, pid, NA, E, x1a_p, dst_p, ptr_a, ptr_a, FA_p,
+                     UA_p, HA_p, ARGA_p, dga_p, stat_p, coef_p,
+                     bnwa_p, bnba_p, pw_p, NDA_p, dxa_p, dua_p, dfoa_p, part_p, w1_p, w2_p,
+                     b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+                     False, MODE, IS_F64, BR, BE, BO, BM, BC)
+    else:
+        _seg_b2_body(pid - PA, pid, NB, E, x1b_p, src_p, ptr_b, perm_b, FB_p,
+                     UB_p, HB_p, ARGB_p, dgb_p, stat_p + 2 * BC,
+                     coef_p + 3 * BC, bnwb_p, bnbb_p, pw_p, NDB_p, dxb_p, dub_p, dfob_p,
+                     part_p, w1_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+                     True, MODE, IS_F64, BR, BE, BO, BM, BC)
+
+
+# ------------------------------------------------------------------------------------------
+# backward 4: fixed-order sum of per-program partials
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def sum_rows_kernel(p_ptr, out_ptr, P, N, BLOCK_P: tl.constexpr, BLOCK_N: tl.constexpr):
+    """out[i] = sum over q of p[q, i]: tiles of BLOCK_P rows, each reduced by tl.sum and
+    added in row order (a fixed order, so identical run to run)."""
+    i = tl.program_id(0).to(tl.int64) * BLOCK_N + tl.arange(0, BLOCK_N)
+    m = i < N
+    acc = tl.zeros([BLOCK_N], p_ptr.dtype.element_ty)
+    for q in range(0, P, BLOCK_P):
+        rows = q + tl.arange(0, BLOCK_P)
+        t = tl.load(p_ptr + rows.to(tl.int64)[:, None] * N + i[None, :],
+                    mask=(rows < P)[:, None] & m[None, :], other=0.0)
+        acc += tl.sum(t, axis=0)
+    tl.store(out_ptr + i, acc.to(out_ptr.dtype.element_ty), mask=m)
+
+
+# ------------------------------------------------------------------------------------------
+# backward 5: gradients of the layer's inputs (node sums of the other stream's per-edge
+# grads; mean: spread back over the segment; first layer: node features and dist)
+# ------------------------------------------------------------------------------------------
+@triton.jit
+def _fin_node_body(pl, S, E, ptr_p, perm_p, du_p, dx_p, dx2_p, ddist_p, dfo_p, dfeat_p,
+                   NPP, CO, HAS_PERM: tl.constexpr, IS_A: tl.constexpr, MODE: tl.constexpr,
+                   IS_F64: tl.constexpr, BR: tl.constexpr, BO: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    ko = tl.arange(0, BO)
+    kom = ko < CO
+    for i in range(0, NPP):
+        nd, valid, start, end = _node_range(pl, i, NPP, S, ptr_p, E)
+        acc = tl.zeros([BR, BO], ACC)
+        for p in range(start, end, BR):
+            pos = p + tl.arange(0, BR)
+            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+            acc += tl.load(du_p + row[:, None] * CO + ko[None, :],
+                           mask=pm[:, None] & kom[None, :], other=0.0).to(ACC)
+            if MODE == 0:
+                if IS_A:
+                    d = (tl.load(dx_p + row, mask=pm, other=0.0).to(ACC)
+                         + tl.load(dx2_p + row, mask=pm, other=0.0).to(ACC))
+                    tl.store(ddist_p + row, d.to(ddist_p.dtype.element_ty), mask=pm)
+        tot = tl.sum(acc, axis=0)
+        if MODE == 0:
+            g = tl.load(dfo_p + nd * CO + ko, mask=kom, other=0.0).to(ACC) + tot
+            tl.store(dfeat_p + nd * CO + ko, g.to(dfeat_p.dtype.element_ty), mask=kom & valid)
+        else:
+            dm = tot / tl.maximum(end - start, 1).to(ACC)
+            for p in range(start, end, BR):
+                pos = p + tl.arange(0, BR)
+                row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+                m = pm[:, None] & kom[None, :]
+                ptrs = dx_p + row[:, None] * CO + ko[None, :]
+                d = tl.load(ptrs, mask=m, other=0.0).to(ACC) + dm[None, :]
+                tl.store(ptrs, d.to(dx_p.dtype.element_ty), mask=m)
+
+
+@triton.jit
+def fin_node_kernel(ptr_a, ptr_b, perm_b, dua_p, dub_p, dxa_p, dxb_p, ddist_p, dfoa_p, dfob_p,
+                    dfa_p, dfb_p, E, NA, NB, QA, NPP, CO, MODE: tl.constexpr,
+                    IS_F64: tl.constexpr, BR: tl.constexpr, BO: tl.constexpr):
+    pid = tl.program_id(0)
+    if pid < QA:
+        _fin_node_body(pid, NA, E, ptr_a, ptr_a, dub_p, dxa_p, dxb_p, ddist_p, dfoa_p, dfa_p,
+                       NPP, CO, False, True, MODE, IS_F64, BR, BO)
+    else:
+        _fin_node_body(pid - QA, NB, E, ptr_b, perm_b, dua_p, dxb_p, dxa_p, ddist_p, dfob_p,
+                       dfb_p, NPP, CO, True, False, MODE, IS_F64, BR, BO)
+
+
+@triton.jit
+def fin_transpose_kernel(dga_p, dgb_p, dua_p, dub_p, N, BLOCK: tl.constexpr):
+    """transpose: dgA_prev += dzB's second half (dub), dgB_prev += dzA's (dua)."""
+    i = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
+    m = i < N
+    a = tl.load(dga_p + i, mask=m, other=0.0) + tl.load(dub_p + i, mask=m, other=0.0)
+    b = tl.load(dgb_p + i, mask=m, other=0.0) + tl.load(dua_p + i, mask=m, other=0.0)
+    tl.store(dga_p + i, a, mask=m)
+    tl.store(dgb_p + i, b, mask=m)

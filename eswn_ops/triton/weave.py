@@ -1,0 +1,368 @@
+"""Fused feature-weaving layer of ESWN (forward and backward) in Triton.
+
+``weave_layer(state, idx, params, bn_a, bn_b, first, cross, update_stats=True) -> (gA, gB)``
+computes exactly what ``eswn_ops.nn.eswn`` does for one layer (``first`` / ``later`` with
+``run_layer``): both streams, shared phi1/phi2, one BatchNorm per stream, PReLU.
+
+Launches per layer (kernels in ``_weave_kernels.py``; each launch covers both streams):
+
+forward
+  1. node_fwd_kernel   (first layer / cross="mean"; none for "transpose"): per node the
+     node-level half of z (first layer: the point features; mean: the segment mean of the
+     previous g) and its projections P1 = W1_oth f, P2 = W2_oth f, used by the other stream.
+  2. seg_fwd_kernel    per own node: h = max over the segment of W1 z + b1 (first in segment
+     order on ties), arg, then v = W2 [z, h] + b2 (the rows are walked twice, the second time
+     cache-hot) written to the output buffer, and per-program BN partials (count, mean, M2).
+  3. bn_stats_kernel   one program: fixed-order reduction of the partials -> mean, invstd;
+     running mean / var / num_batches_tracked updated in place (eval: the running stats).
+  4. bn_apply_kernel   g = PReLU(BN(v)) in place.
+backward
+  1. seg_b1_kernel     recompute v; per node sum(do), sum(vhat); per-program sum(do),
+     sum(do vhat), PReLU-weight partials.
+  2. bn_bwd_kernel     one program: dbn weight/bias, dprelu, BN-backward coefficients.
+  3. seg_b2_kernel     recompute v, dv; dh from the node sums; dz (edge part written as the
+     input gradient, other-node part per edge), own-node gradients, weight partials.
+  4. sum_rows_kernel   fixed-order reduction of the weight partials (W1, b1, W2, b2).
+  5. fin_node_kernel   (first / mean) node sums of the other stream's per-edge grads
+     (mean: spread back over each segment; first: d fa_pt, d fb_pt, d dist) or
+     fin_transpose_kernel (transpose: elementwise adds).
+
+Saved for backward: the layer's inputs (state, idx, params: nothing new per edge), node-level
+h (NA+NB, Cmid), arg positions (int32), the node features of the mean (NA+NB, C; first
+layer: the inputs themselves) and the BN mean/invstd. No float atomics anywhere: every
+cross-program reduction goes through per-program partials summed in a fixed order.
+"""
+from __future__ import annotations
+
+from typing import Sequence, Tuple
+
+import torch
+import triton
+from torch import Tensor
+
+from eswn_ops.triton import _utils  # noqa: F401  (installs the interpreter compat patch)
+from eswn_ops.triton import _weave_kernels as K
+
+__all__ = ["weave_layer", "supported", "CONFIG"]
+
+MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE = 0, 1, 2
+
+# Targets for the number of programs per stream (each program owns NPP consecutive nodes).
+# b2 has the largest per-program partial (the weight gradients), so it uses fewer programs.
+CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 512,
+          "node_programs": 4096, "block_r": 16}
+
+
+def supported(cross: str, device, dtype) -> bool:
+    """True when weave_layer runs fused (else it falls back to the unfused composition)."""
+    device = torch.device(device)
+    if cross not in ("mean", "transpose"):
+        return False
+    if dtype not in (torch.float32, torch.float64):
+        return False
+    if device.type == "cuda":
+        return True
+    return device.type == "cpu" and _utils.interpreting()
+
+
+def _pow2(c: int) -> int:
+    return max(16, triton.next_power_of_2(max(int(c), 1)))
+
+
+def _npp(n: int, target: int) -> int:
+    return max(1, -(-n // max(1, target)))
+
+
+def _bn_flags(bn_a, bn_b, update_stats: bool):
+    flags = []
+    for bn in (bn_a, bn_b):
+        train = bool(bn.training or not bn.track_running_stats)
+        upd = bool(train and update_stats and bn.track_running_stats)
+        flags.append((train, upd))
+    return flags
+
+
+def _fallback(state, idx, params, bn_a, bn_b, first, cross, update_stats):
+    """The unfused composition of eswn_ops.nn.eswn (first / later / run_layer)."""
+    from eswn_ops.nn.functional import EswnOps, Stream, cross as cross_fn, weave_stream
+
+    src, dst, row_ptr, col_ptr, col_perm = idx
+    w1, b1, w2, b2, bnaw, bnab, bnbw, bnbb, pw = params
+    sa = Stream(row_ptr, None, src, row_ptr.numel() - 1)
+    sb = Stream(col_ptr, col_perm, dst, col_ptr.numel() - 1)
+    if first:
+        fa, fb, dist = state
+        a, b, d = fa.index_select(0, src), fb.index_select(0, dst), dist[:, None]
+        zA, zB = torch.cat([a, d, b], 1), torch.cat([b, d, a], 1)
+    else:
+        zA, zB = cross_fn(state[0], state[1], sa, sb, cross, EswnOps)
+    gA = weave_stream(zA, sa, w1, b1, w2, b2, bn_a, bnaw, bnab, pw, EswnOps, update_stats)
+    gB = weave_stream(zB, sb, w1, b1, w2, b2, bn_b, bnbw, bnbb, pw, EswnOps, update_stats)
+    return gA, gB
+
+
+class _Cfg:
+    pass
+
+
+def _dummy(like: Tensor) -> Tensor:
+    return torch.zeros(1, dtype=like.dtype, device=like.device)
+
+
+class _WeaveFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, cfg, bn_a, bn_b, *tensors):
+        ns = cfg.n_state
+        state = tensors[:ns]
+        src, dst, row_ptr, col_ptr, col_perm = tensors[ns:ns + 5]
+        w1, b1, w2, b2, bnaw, bnab, bnbw, bnbb, pw = tensors[ns + 5:]
+        mode = cfg.mode
+        dev = w1.device
+        dt = w1.dtype
+        f64 = dt == torch.float64
+        acc = torch.float64 if f64 else torch.float32
+        E = src.numel()
+        NA, NB = row_ptr.numel() - 1, col_ptr.numel() - 1
+        CMID, CIN = w1.shape
+        COUT = w2.shape[0]
+        if mode == MODE_FIRST:
+            fa, fb, dist = state
+            FA, FB = fa.contiguous(), fb.contiguous()
+            x1a = x1b = dist.contiguous()
+            CN = CO = FA.shape[1]
+            CE = 1
+        else:
+            x1a, x1b = state[0].contiguous(), state[1].contiguous()
+            CN, CE, CO = 0, x1a.shape[1], x1a.shape[1]
+            FA = FB = None
+        OFF_E, OFF_O = CN, CN + CE
+        BR = CONFIG["block_r"]
+        BE, BO, BM, BC = _pow2(CE), _pow2(CO), _pow2(CMID), _pow2(COUT)
+        src, dst = src.contiguous(), dst.contiguous()
+        row_ptr, col_ptr, col_perm = row_ptr.contiguous(), col_ptr.contiguous(), col_perm.contiguous()
+        dmy = _dummy(w1)
+        # 1. node kernel
+        P1A = torch.empty((NA, CMID), dtype=acc, device=dev)
+        P2A = torch.empty((NA, COUT), dtype=acc, device=dev)
+        P1B = torch.empty((NB, CMID), dtype=acc, device=dev)
+        P2B = torch.empty((NB, COUT), dtype=acc, device=dev)
+        if mode != MODE_TRANSPOSE:
+            if mode == MODE_MEAN:
+                FA = torch.empty((NA, CO), dtype=dt, device=dev)
+                FB = torch.empty((NB, CO), dtype=dt, device=dev)
+            npp = _npp(max(NA, NB), CONFIG["node_programs"])
+            QA, QB = -(-NA // npp), -(-NB // npp)
+            K.node_fwd_kernel[(QA + QB,)](
+                x1a, x1b, row_ptr, col_ptr, col_perm, FA, FB, P1A, P2A, P1B, P2B, w1, w2,
+                E, NA, NB, QA, npp, CO, CIN, CMID, COUT, OFF_O,
+                MODE=mode, IS_F64=f64, BR=BR, BO=BO, BM=BM, BC=BC)
+        else:
+            FA = FB = dmy
+        # 2. segment kernel
+        (train, upd_a), (_, upd_b) = cfg.flags
+        upd = upd_a
+        gA = torch.empty((E, COUT), dtype=dt, device=dev)
+        gB = torch.empty((E, COUT), dtype=dt, device=dev)
+        HA = torch.empty((NA, CMID), dtype=dt, device=dev)
+        HB = torch.empty((NB, CMID), dtype=dt, device=dev)
+        ARGA = torch.empty((NA, CMID), dtype=torch.int32, device=dev)
+        ARGB = torch.empty((NB, CMID), dtype=torch.int32, device=dev)
+        npp = _npp(max(NA, NB), CONFIG["fwd_programs"])
+        PA, PB = -(-NA // npp), -(-NB // npp)
+        part = torch.empty((PA + PB, 3, BC), dtype=acc, device=dev)
+        K.seg_fwd_kernel[(PA + PB,)](
+            x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, P1A, P2A, P1B, P2B,
+            HA, ARGA, HB, ARGB, gA, gB, part, w1, b1, w2, b2,
+            E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+            MODE=mode, STATS=train, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC)
+        # 3. statistics (+ running-stat update)
+        stat = torch.empty((2, 2, BC), dtype=acc, device=dev)
+
+        def bufs(bn):
+            if bn.track_running_stats and bn.running_mean is not None:
+                return bn.running_mean, bn.running_var, bn.num_batches_tracked
+            z = torch.zeros(1, dtype=acc, device=dev)
+            return z, z, torch.zeros(1, dtype=torch.int64, device=dev)
+
+        rma, rva, nba = bufs(bn_a)
+        rmb, rvb, nbb = bufs(bn_b)
+        K.bn_stats_kernel[(1,)](
+            part, PA, PB, stat, rma, rva, nba, rmb, rvb, nbb, COUT,
+            eps_a=float(bn_a.eps), eps_b=float(bn_b.eps),
+            mom_a=0.0 if bn_a.momentum is None else float(bn_a.momentum),
+            mom_b=0.0 if bn_b.momentum is None else float(bn_b.momentum),
+            TRAIN=train, UPDATE=upd, MOMN_A=bn_a.momentum is None,
+            MOMN_B=bn_b.momentum is None, IS_F64=f64, BP=128, BC=BC)
+        # 4. normalisation + PReLU, in place
+        BLOCK_E = 64
+        K.bn_apply_kernel[(triton.cdiv(E, BLOCK_E), 2)](
+            gA, gB, stat, bnaw, bnab, bnbw, bnbb, pw, E, COUT,
+            IS_F64=f64, BLOCK_E=BLOCK_E, BC=BC)
+
+        ctx.cfg = cfg
+        ctx.dims = (E, NA, NB, CN, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O, BE, BO, BM, BC)
+        node_feats = (FA, FB) if mode == MODE_MEAN else ()
+        ctx.save_for_backward(*state, src, dst, row_ptr, col_ptr, col_perm,
+                              w1, b1, w2, b2, bnaw, bnab, bnbw, bnbb, pw,
+                              HA, HB, ARGA, ARGB, stat, *node_feats)
+        return gA, gB
+
+    @staticmethod
+    def backward(ctx, dgA, dgB):
+        cfg = ctx.cfg
+        mode = cfg.mode
+        ns = cfg.n_state
+        saved = ctx.saved_tensors
+        state = saved[:ns]
+        src, dst, row_ptr, col_ptr, col_perm = saved[ns:ns + 5]
+        w1, b1, w2, b2, bnaw, bnab, bnbw, bnbb, pw = saved[ns + 5:ns + 14]
+        HA, HB, ARGA, ARGB, stat = saved[ns + 14:ns + 19]
+        (E, NA, NB, CN, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O, BE, BO, BM, BC) = ctx.dims
+        dev, dt = w1.device, w1.dtype
+        f64 = dt == torch.float64
+        acc = torch.float64 if f64 else torch.float32
+        BR = CONFIG["block_r"]
+        train = cfg.flags[0][0]
+        if mode == MODE_FIRST:
+            fa, fb, dist = state
+            FA, FB = fa.contiguous(), fb.contiguous()
+            x1a = x1b = dist.contiguous()
+            UA, UB = FB, FA
+        elif mode == MODE_MEAN:
+            x1a, x1b = state[0].contiguous(), state[1].contiguous()
+            FA, FB = saved[ns + 19:ns + 21]
+            UA, UB = FB, FA
+        else:
+            x1a, x1b = state[0].contiguous(), state[1].contiguous()
+            FA = FB = _dummy(w1)
+            UA, UB = x1b, x1a
+        dgA = torch.zeros((E, COUT), dtype=dt, device=dev) if dgA is None else dgA.contiguous()
+        dgB = torch.zeros((E, COUT), dtype=dt, device=dev) if dgB is None else dgB.contiguous()
+        # 1. BN / PReLU backward statistics
+        npp = _npp(max(NA, NB), CONFIG["b1_programs"])
+        PA, PB = -(-NA // npp), -(-NB // npp)
+        NDA = torch.empty((NA, 2, BC), dtype=acc, device=dev)
+        NDB = torch.empty((NB, 2, BC), dtype=acc, device=dev)
+        part1 = torch.empty((PA + PB, 3, BC), dtype=acc, device=dev)
+        K.seg_b1_kernel[(PA + PB,)](
+            x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, UA, UB, HA, HB,
+            dgA, dgB, stat, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, part1, w2, b2,
+            E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
+            MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC)
+        # 2. coefficients, dbn, dprelu
+        coef = torch.empty((2, 3, BC), dtype=acc, device=dev)
+        gbn = torch.empty((2, 2, COUT), dtype=dt, device=dev)
+        gpw = torch.empty((1,), dtype=dt, device=dev)
+        K.bn_bwd_kernel[(1,)](part1, PA, PB, stat, bnaw, bnbw, coef, gbn, gpw, E, COUT,
+                              TRAIN=train, IS_F64=f64, BP=128, BC=BC)
+        # 3. main gradient pass
+        npp2 = _npp(max(NA, NB), CONFIG["b2_programs"])
+        PA2, PB2 = -(-NA // npp2), -(-NB // npp2)
+        NW = CMID * CIN + CMID + COUT * (CIN + CMID) + COUT
+        part2 = torch.empty((PA2 + PB2, NW), dtype=acc, device=dev)
+        if mode == MODE_FIRST:
+            dxa = torch.empty((E,), dtype=dt, device=dev)
+            dxb = torch.empty((E,), dtype=dt, device=dev)
+            dfoa = torch.empty((NA, CO), dtype=acc, device=dev)
+            dfob = torch.empty((NB, CO), dtype=acc, device=dev)
+        else:
+            dxa = torch.empty((E, CE), dtype=dt, device=dev)
+            dxb = torch.empty((E, CE), dtype=dt, device=dev)
+            dfoa = dfob = torch.zeros(1, dtype=acc, device=dev)
+        dua = torch.empty((E, CO), dtype=acc, device=dev)
+        dub = torch.empty((E, CO), dtype=acc, device=dev)
+        K.seg_b2_kernel[(PA2 + PB2,)](
+            x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, UA, UB, HA, ARGA, HB, ARGB,
+            dgA, dgB, stat, coef, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, dxa, dxb, dua, dub,
+            dfoa, dfob, part2, w1, w2, b2, E, NA, NB, PA2, npp2, CE, CO, CIN, CMID, COUT,
+            OFF_E, OFF_O, MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC)
+        # 4. weight gradients
+        gw = torch.empty((NW,), dtype=dt, device=dev)
+        BLK = 64
+        K.sum_rows_kernel[(triton.cdiv(NW, BLK),)](part2, gw, PA2 + PB2, NW, BLOCK_P=64,
+                                                   BLOCK_N=BLK)
+        o = 0
+        gw1 = gw[o:o + CMID * CIN].view(CMID, CIN)
+        o += CMID * CIN
+        gb1 = gw[o:o + CMID]
+        o += CMID
+        gw2 = gw[o:o + COUT * (CIN + CMID)].view(COUT, CIN + CMID)
+        o += COUT * (CIN + CMID)
+        gb2 = gw[o:o + COUT]
+        # 5. input gradients
+        if mode == MODE_TRANSPOSE:
+            BLK = 1024
+            n = E * CE
+            K.fin_transpose_kernel[(triton.cdiv(n, BLK),)](dxa, dxb, dua, dub, n, BLOCK=BLK)
+            dstate = (dxa, dxb)
+        else:
+            npp = _npp(max(NA, NB), CONFIG["node_programs"])
+            QA, QB = -(-NA // npp), -(-NB // npp)
+            if mode == MODE_FIRST:
+                dfa = torch.empty((NA, CO), dtype=dt, device=dev)
+                dfb = torch.empty((NB, CO), dtype=dt, device=dev)
+                ddist = torch.empty((E,), dtype=dt, device=dev)
+            else:
+                dfa = dfb = ddist = _dummy(w1)
+            K.fin_node_kernel[(QA + QB,)](
+                row_ptr, col_ptr, col_perm, dua, dub, dxa, dxb, ddist, dfoa, dfob, dfa, dfb,
+                E, NA, NB, QA, npp, CO, MODE=mode, IS_F64=f64, BR=BR, BO=BO)
+            if mode == MODE_FIRST:
+                dstate = (dfa.to(state[0].dtype), dfb.to(state[1].dtype),
+                          ddist.to(state[2].dtype))
+            else:
+                dstate = (dxa, dxb)
+        grads = list(dstate) + [None] * 5 + [gw1, gb1, gw2, gb2, gbn[0, 0], gbn[0, 1],
+                                             gbn[1, 0], gbn[1, 1], gpw.view_as(pw)]
+        needs = ctx.needs_input_grad[3:]
+        grads = [g if need else None for g, need in zip(grads, needs)]
+        return (None, None, None, *grads)
+
+
+def _empty_result(state, params, first):
+    w2 = params[2]
+    cout = w2.shape[0]
+    z = w2.new_zeros((0, cout))
+    if torch.is_grad_enabled():
+        # keep the outputs connected to the inputs (all gradients are zero)
+        dep = sum(p.sum() * 0 for p in list(params) + list(state) if p.requires_grad)
+        if isinstance(dep, Tensor):
+            z = z + dep
+    return z, z.clone()
+
+
+def weave_layer(state: Sequence[Tensor], idx: Sequence[Tensor], params: Sequence[Tensor],
+                bn_a: torch.nn.BatchNorm1d, bn_b: torch.nn.BatchNorm1d, first: bool,
+                cross: str, update_stats: bool = True) -> Tuple[Tensor, Tensor]:
+    """One fused feature-weaving layer (both streams). See the module docstring.
+
+    state: (fa_pt, fb_pt, dist) when ``first`` else (gA_prev, gB_prev);
+    idx: (src, dst, row_ptr, col_ptr, col_perm) of an EdgeSet;
+    params: (W1, b1, W2, b2, bnA_w, bnA_b, bnB_w, bnB_b, prelu_w).
+    Falls back to the unfused composition where :func:`supported` says no.
+    """
+    state = tuple(state)
+    idx = tuple(idx)
+    params = tuple(params)
+    if cross not in ("mean", "mean_src", "transpose"):
+        raise ValueError(f"cross must be 'mean', 'mean_src' or 'transpose', got {cross!r}")
+    w1 = params[0]
+    src = idx[0]
+    E = src.numel()
+    flags = _bn_flags(bn_a, bn_b, update_stats)
+    fused = (supported("mean" if first else cross, w1.device, w1.dtype)
+             and all(t.dtype == w1.dtype for t in params + state)
+             and flags[0] == flags[1] and E < 2 ** 31
+             and bn_a.affine and bn_b.affine and params[4] is not None)
+    if not fused:
+        return _fallback(state, idx, params, bn_a, bn_b, first, cross, update_stats)
+    if E == 0:
+        return _empty_result(state, params, first)
+    if flags[0][0] and E == 1:
+        raise ValueError("Expected more than 1 value per channel when training, got E = 1 "
+                         "edge")
+    cfg = _Cfg()
+    cfg.mode = MODE_FIRST if first else (MODE_MEAN if cross == "mean" else MODE_TRANSPOSE)
+    cfg.n_state = len(state)
+    cfg.flags = flags
+    return _WeaveFn.apply(cfg, bn_a, bn_b, *state, *idx, *params)

@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# The GPU suite, in one call on the device machine (see docs/gpu_suite.md):
+#   build the extension with CUDA for the card's torch, run the CUDA tests (the pytest suite,
+#   whose backend matrix now includes cuda-compiled and cuda-triton; the standalone CUDA
+#   self-check; the fused-layer and Triton tests), the op self-check under compute-sanitizer
+#   memcheck, then the GPU benchmarks. Logs and JSON go to $OUT (at most 8 files).
+# Usage: bash scripts/gpu_suite.sh [build|test|memcheck|bench|all]...   (default: all)
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-benchmarks/out/gpu}
+mkdir -p "$OUT"
+LOG="$OUT/suite.log"
+export PYTHONUNBUFFERED=1 ESWN_OPS_QUIET=1
+export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
+steps=("$@"); [ ${#steps[@]} -eq 0 ] && steps=(all)
+has() { for s in "${steps[@]}"; do [ "$s" = "$1" ] || [ "$s" = all ] && return 0; done; return 1; }
+say() { echo "=== $* ($(date +%T))" | tee -a "$LOG"; }
+status=0
+
+if has build; then
+  say build
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>&1 | tee -a "$LOG"
+  python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" 2>&1 | tee -a "$LOG"
+  if ! python -c "import eswn_ops, sys; sys.exit(0 if eswn_ops.compiled_has_cuda() else 1)" 2>/dev/null; then
+    FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=${MAX_JOBS:-16} \
+      python setup.py -q build_ext --inplace >> "$LOG" 2>&1 || { say BUILD FAILED; tail -60 "$LOG"; exit 1; }
+  fi
+  python -c "import eswn_ops; print('compiled CUDA kernels:', eswn_ops.compiled_has_cuda(), 'triton:', eswn_ops.triton_available())" 2>&1 | tee -a "$LOG"
+fi
+
+if has test; then
+  say "cuda selfcheck"
+  timeout 300 python tests/cuda_selfcheck.py > "$OUT/selfcheck.log" 2>&1; rc=$?
+  grep -E "FAIL|Error|error" "$OUT/selfcheck.log" | head -30 | tee -a "$LOG"; tail -3 "$OUT/selfcheck.log" | tee -a "$LOG"
+  [ $rc -eq 0 ] || status=1
+  say "pytest (CPU + CUDA + Triton)"
+  timeout ${PYTEST_TIMEOUT:-420} python -m pytest -q -p no:cacheprovider -rfE ${PYTEST_ARGS:-tests} > "$OUT/pytest.log" 2>&1; rc=$?
+  grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest.log" | tail -40 | tee -a "$LOG"
+  [ $rc -eq 0 ] || status=1
+fi
+
+if has memcheck; then
+  say "compute-sanitizer memcheck (op self-check)"
+  timeout 400 compute-sanitizer --tool memcheck --error-exitcode 99 --print-limit 20 \
+    python tests/cuda_selfcheck.py ${MEMCHECK_ARGS:-} > "$OUT/memcheck.log" 2>&1; rc=$?
+  grep -E "ERROR SUMMARY|Invalid|FAIL" "$OUT/memcheck.log" | head -20 | tee -a "$LOG"
+  echo "memcheck exit $rc" | tee -a "$LOG"
+  [ $rc -eq 0 ] || status=1
+fi
+
+if has bench; then
+  say "bench: ops"
+  timeout 240 python benchmarks/ops_gpu.py --out "$OUT" 2>&1 | grep -v '^{' | tee -a "$LOG"
+  say "bench: training step"
+  timeout 300 python benchmarks/train_step.py --out "$OUT" 2>&1 | grep -v '^{' | tee -a "$LOG"
+  say "bench: radius"
+  timeout 240 python benchmarks/radius_gpu.py --out "$OUT" 2>&1 | grep -v '^{' | tee -a "$LOG"
+  say "bench: memory (Table 3)"
+  timeout 300 python benchmarks/memory.py --device cuda --sizes 256 512 1024 --batch 2 \
+    --out "$OUT" 2>&1 | tail -20 | tee -a "$LOG"
+fi
+say "done, status $status"
+exit $status
