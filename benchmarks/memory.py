@@ -7,7 +7,7 @@ torch.autograd.graph.saved_tensors_hooks during one forward: exact and repeatabl
 is the peak allocated memory of a forward + backward (torch.cuda.max_memory_allocated) above
 what the inputs and weights already held. Time is the median of forward + backward.
 
-    python benchmarks/memory.py                       # default sweep, ~1 min on 2 CPU cores
+    python benchmarks/memory.py                       # default sweep N = 64..256, ~1 min on 2 CPU cores
     python benchmarks/memory.py --sizes 512 --batch 2 # the acceptance size of issue 3
 Writes a table to stdout, JSON and a log-log PNG plot to --out (default benchmarks/out).
 """
@@ -159,7 +159,7 @@ def plot(results, path, memory_kind):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 256, 512],
+    p.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 256],
                    help="N = M values to sweep")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--layers", type=int, default=10)
@@ -173,7 +173,7 @@ def main(argv=None):
                         "--edges-per-node alone fixes E)")
     p.add_argument("--cross", default="mean", choices=["mean", "mean_src", "transpose"])
     p.add_argument("--variants", nargs="+", default=VARIANTS, choices=VARIANTS)
-    p.add_argument("--repeats", type=int, default=3, help="timed runs per point (median)")
+    p.add_argument("--repeats", type=int, default=2, help="timed runs per point (median)")
     p.add_argument("--dense-max-n", type=int, default=1024,
                    help="skip dense variants above this N (their memory grows as N*M)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

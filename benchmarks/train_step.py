@@ -20,6 +20,33 @@ from benchmarks._timing import cuda_time, meta, peak_extra  # noqa: E402
 from eswn_ops.nn import ESWN  # noqa: E402
 
 
+def clustered_features(B, N, C, split, k, seed=0):
+    """Features whose distance parts form clusters of k points (both sides share the
+    centres), and the radius that selects about k edges per A-node on them: the edge counts of
+    a trained extractor, selected by radius as ESWN does (not by kNN)."""
+    g = torch.Generator().manual_seed(seed)
+    D = C - split
+    centres = torch.randn(B, N // k, D, generator=g).repeat_interleave(k, 1)
+    fa_dis = centres + 0.25 * torch.randn(B, N, D, generator=g)
+    fb_dis = centres + 0.25 * torch.randn(B, N, D, generator=g)
+    fa = torch.cat([fa_dis, torch.randn(B, N, split, generator=g)], -1)
+    fb = torch.cat([fb_dis, torch.randn(B, N, split, generator=g)], -1)
+    da = torch.nn.functional.normalize(fa_dis[0], dim=-1)
+    db = torch.nn.functional.normalize(fb_dis[0], dim=-1)
+    r = float(torch.cdist(da, db).flatten().kthvalue(k * N).values)
+    return fa, fb, r
+
+
+def profile(model, step, label, rows=12):
+    from torch.profiler import ProfilerActivity, profile as prof
+
+    with prof(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as p:
+        step()
+        torch.cuda.synchronize()
+    print(f"\n--- profile: {label}")
+    print(p.key_averages().table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=60))
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--batch", type=int, default=8)
@@ -30,12 +57,12 @@ def main(argv=None):
     p.add_argument("--k", type=int, default=32)
     p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
     p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--profile", action="store_true", help="print a torch.profiler table")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
     args = p.parse_args(argv)
     dev = torch.device("cuda")
-    g = torch.Generator().manual_seed(0)
-    fa = torch.randn(args.batch, args.n, args.in_channels, generator=g).to(dev)
-    fb = torch.randn(args.batch, args.n, args.in_channels, generator=g).to(dev)
+    fa, fb, r = clustered_features(args.batch, args.n, args.in_channels, 16, args.k)
+    fa, fb = fa.to(dev), fb.to(dev)
     fa.requires_grad_(True)
     fb.requires_grad_(True)
     variants = []
@@ -49,7 +76,7 @@ def main(argv=None):
     for name, be, kw in variants:
         torch.manual_seed(0)
         model = ESWN(args.in_channels, split=16, layers=args.layers, channels=args.channels,
-                     radius=2.0, max_neighbors=args.k, **kw).to(dev).train()
+                     radius=r, **kw).to(dev).train()
 
         def step():
             out = model(fa, fb)
@@ -60,6 +87,8 @@ def main(argv=None):
             step()
             E, peak = peak_extra(step)
             ms = cuda_time(step, warmup=2, repeats=args.repeats)
+            if args.profile:
+                profile(model, step, name)
         rows.append(dict(variant=name, E=E, ms=ms, peak_bytes=peak))
         print(json.dumps(rows[-1]), flush=True)
         del model

@@ -51,13 +51,22 @@ except Exception as exc:  # pragma: no cover - exercised only without a build
         )
 
 
+_KERNELS: dict = {}
+
+
 def _has_kernel(op: str, key: str) -> bool:
-    if not LIB_LOADED:
-        return False
-    try:
-        return torch._C._dispatch_has_kernel_for_dispatch_key(f"eswn_ops::{op}", key)
-    except RuntimeError:
-        return False
+    """Whether eswn_ops._C registered a kernel of ``op`` for dispatch key ``key``. Read once
+    and cached: a plain Python constant, so torch.compile does not break the graph on it."""
+    got = _KERNELS.get((op, key))
+    if got is None:
+        got = False
+        if LIB_LOADED:
+            try:
+                got = bool(torch._C._dispatch_has_kernel_for_dispatch_key(f"eswn_ops::{op}", key))
+            except RuntimeError:
+                got = False
+        _KERNELS[(op, key)] = got
+    return got
 
 
 def compiled_has_cpu() -> bool:
@@ -68,12 +77,18 @@ def compiled_has_cuda() -> bool:
     return _has_kernel("segment_max", "CUDA")
 
 
+_TRITON: list = []
+
+
 def triton_available() -> bool:
-    try:
-        from eswn_ops import triton as _t
-    except Exception:
-        return False
-    return bool(getattr(_t, "AVAILABLE", False))
+    if not _TRITON:
+        try:
+            from eswn_ops import triton as _t
+
+            _TRITON.append(bool(getattr(_t, "AVAILABLE", False)))
+        except Exception:
+            _TRITON.append(False)
+    return _TRITON[0]
 
 
 def _normalise(name: str) -> str:

@@ -41,10 +41,11 @@ class EdgeSet:
     def _derive(src: Tensor, dst: Tensor, ptr_a: Tensor, ptr_b: Tensor, num_a: int, num_b: int,
                 dist: Optional[Tensor] = None) -> "EdgeSet":
         """src/dst must already be canonical (sorted by (src, dst)), int64."""
-        row_ptr = _offsets(torch.bincount(src, minlength=num_a)[:num_a])
+        # src is sorted: row_ptr[n] = first edge with src >= n (static shape, no bincount)
+        row_ptr = torch.searchsorted(src, torch.arange(num_a + 1, device=src.device))
         # a stable sort by dst of a list sorted by (src, dst) orders it by (dst, src)
-        col_perm = torch.sort(dst, stable=True).indices
-        col_ptr = _offsets(torch.bincount(dst, minlength=num_b)[:num_b])
+        dst_sorted, col_perm = torch.sort(dst, stable=True)
+        col_ptr = torch.searchsorted(dst_sorted, torch.arange(num_b + 1, device=dst.device))
         return EdgeSet(src, dst, row_ptr, col_perm, col_ptr, ptr_a.long(), ptr_b.long(), dist)
 
     @classmethod

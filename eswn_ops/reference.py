@@ -86,7 +86,8 @@ def radius_edges(
                 dm = torch.where(keep, d, torch.full_like(d, float("inf")))
                 order = torch.sort(dm, dim=1, stable=True).indices
                 rank = torch.empty_like(order)
-                rank.scatter_(1, order, torch.arange(d.shape[1]).expand_as(order).contiguous())
+                rank.scatter_(1, order, torch.arange(d.shape[1], device=d.device)
+                              .expand_as(order).contiguous())
                 keep = keep & (rank < k)
             n, m = keep.nonzero(as_tuple=True)
             srcs.append(n + a0)
@@ -117,8 +118,9 @@ def _segment_argmax(x: Tensor, ptr: Tensor, perm: Optional[Tensor]) -> Tensor:
     # maximum per segment (NaN treated as +inf, and preferred over a real +inf)
     best = torch.full((S, C), float("-inf"), dtype=xs.dtype, device=xs.device)
     best = best.scatter_reduce(0, seg[:, None].expand(-1, C), key, "amax", include_self=True)
-    has_nan = torch.zeros((S, C), dtype=torch.bool, device=xs.device)
-    has_nan = has_nan.scatter_reduce(0, seg[:, None].expand(-1, C), isnan, "amax")
+    # (int32: CUDA's scatter_reduce has no bool kernel)
+    has_nan = torch.zeros((S, C), dtype=torch.int32, device=xs.device)
+    has_nan = has_nan.scatter_reduce(0, seg[:, None].expand(-1, C), isnan.int(), "amax") > 0
     hit = key == best.index_select(0, seg)
     hit = hit & (isnan == has_nan.index_select(0, seg))
     pos = torch.arange(rows.numel(), device=xs.device)[:, None].expand(-1, C)

@@ -4,7 +4,7 @@
 #   whose backend matrix now includes cuda-compiled and cuda-triton; the standalone CUDA
 #   self-check; the fused-layer and Triton tests), the op self-check under compute-sanitizer
 #   memcheck, then the GPU benchmarks. Logs and JSON go to $OUT (at most 8 files).
-# Usage: bash scripts/gpu_suite.sh [build|test|memcheck|bench|all]...   (default: all)
+# Usage: bash scripts/gpu_suite.sh [build|test|memcheck|large|bench|tune|all]...  (default: all)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-benchmarks/out/gpu}
@@ -34,17 +34,27 @@ if has test; then
   grep -E "FAIL|Error|error" "$OUT/selfcheck.log" | head -30 | tee -a "$LOG"; tail -3 "$OUT/selfcheck.log" | tee -a "$LOG"
   [ $rc -eq 0 ] || status=1
   say "pytest (CPU + CUDA + Triton)"
-  timeout ${PYTEST_TIMEOUT:-420} python -m pytest -q -p no:cacheprovider -rfE ${PYTEST_ARGS:-tests} > "$OUT/pytest.log" 2>&1; rc=$?
+  # the CUDA-relevant files (CPU-only studies such as DDP over gloo and the quality study run in CI)
+  GPU_TESTS="tests/test_ops.py tests/test_validation.py tests/test_triton.py tests/test_weave_fused.py
+    tests/test_determinism.py tests/test_fuzz.py tests/test_inputs_unmodified.py tests/test_compile.py
+    tests/test_nn.py tests/test_edge_set.py"
+  timeout ${PYTEST_TIMEOUT:-420} python -m pytest -q -p no:cacheprovider -rfE ${PYTEST_ARGS:--n 8 $GPU_TESTS} > "$OUT/pytest.log" 2>&1; rc=$?
   grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest.log" | tail -40 | tee -a "$LOG"
   [ $rc -eq 0 ] || status=1
 fi
 
 if has memcheck; then
   say "compute-sanitizer memcheck (op self-check)"
-  timeout 400 compute-sanitizer --tool memcheck --error-exitcode 99 --print-limit 20 \
-    python tests/cuda_selfcheck.py ${MEMCHECK_ARGS:-} > "$OUT/memcheck.log" 2>&1; rc=$?
-  grep -E "ERROR SUMMARY|Invalid|FAIL" "$OUT/memcheck.log" | head -20 | tee -a "$LOG"
+  timeout ${MEMCHECK_TIMEOUT:-400} compute-sanitizer --tool memcheck --error-exitcode 99 --print-limit 20 \
+    python tests/cuda_selfcheck.py ${MEMCHECK_ARGS:-} >> "$OUT/selfcheck.log" 2>&1; rc=$?
+  grep -E "ERROR SUMMARY|Invalid|FAIL" "$OUT/selfcheck.log" | tail -20 | tee -a "$LOG"
   echo "memcheck exit $rc" | tee -a "$LOG"
+  [ $rc -eq 0 ] || status=1
+fi
+
+if has large; then
+  say "large inputs (E x C > 2^31)"
+  timeout 300 python benchmarks/gpu_large.py 2>&1 | tail -25 | tee -a "$LOG"; rc=${PIPESTATUS[0]}
   [ $rc -eq 0 ] || status=1
 fi
 
@@ -58,6 +68,10 @@ if has bench; then
   say "bench: memory (Table 3)"
   timeout 300 python benchmarks/memory.py --device cuda --sizes 256 512 1024 --batch 2 \
     --out "$OUT" 2>&1 | tail -20 | tee -a "$LOG"
+fi
+if has tune; then
+  say "tune: fused layer launch configuration"
+  timeout 240 python benchmarks/tune_fused.py 2>&1 | tee -a "$LOG"
 fi
 say "done, status $status"
 exit $status

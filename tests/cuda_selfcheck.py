@@ -503,7 +503,9 @@ def run_radius(xa, xb, pa, pb, r, k=None, exact=False):
         key = src * (xb.shape[0] + 1) + dst
         check(bool((key[1:] > key[:-1]).all()), "output not sorted by (src, dst) / duplicates")
     r_src, r_dst, r_dist = ref.radius_edges(xa, xb, pa, pb, r, k, None)
-    if exact or xa.dtype == torch.float64:
+    # r is picked as one of the distances, so an edge can sit exactly at r: the contract lets
+    # backends differ there (within 1e-5 * max(1, r)), in fp64 as in fp32
+    if exact:
         equal(src, r_src, "src")
         equal(dst, r_dst, "dst")
     else:

@@ -168,3 +168,14 @@ def test_cli_tiny(tmp_path):
         assert (tmp_path / f).exists(), f
     assert "eswn" in payload["aggregate"]["main"]
     assert "radius" in payload["aggregate"]["sweep"]
+
+
+def test_eswn_training_negatives_stay_inside_their_pair():
+    from benchmarks.quality.matchers import ESWNMatcher
+    m = ESWNMatcher(32, split=8, layers=1, channels=4, train_negatives=3)
+    gs = torch.tensor([0, 5, 9])
+    gd = torch.tensor([1, 4, 11])
+    s, d = m._with_negatives(gs, gd, b=2, n=6, m=7, device="cpu")
+    assert len(s) == 3 + 2 * 6 * 3
+    assert torch.equal(s[:3], gs) and torch.equal(d[:3], gd)
+    assert torch.equal(s[3:] // 6, d[3:] // 7)  # same pair

@@ -27,7 +27,9 @@ _real_fallback = W._fallback
 
 
 def tol(dtype):
-    return dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-9)
+    # fp32: the fused kernels sum in another order than torch (per-program partials), so long
+    # reductions (BN statistics, weight gradients) differ by a few 1e-5
+    return dict(rtol=1e-4, atol=1e-4) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-9)
 
 
 @pytest.fixture(autouse=True)

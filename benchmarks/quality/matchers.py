@@ -16,7 +16,10 @@ Every matcher takes padded features fa (B, N, C), fb (B, M, C) and offers
   mutual argmax inside the N x M block, dropped when the row's best entry is the dustbin.
 - ESWN: eswn_ops.nn.ESWN on the raw features (distance part normalised inside ESWN); training
   adds the gt pairs with extra_edges and uses matching_nll; predictions argmax_matches (no gt
-  at test time, so only radius edges can be predicted).
+  at test time, so only radius edges can be predicted). ``train_negatives = k`` also adds k
+  random partners per A point to the training edges: with the gt alone, every extra edge
+  (distance > r) is correct, a shortcut the matcher learns instead of the task (measured: 84 %
+  accuracy with the gt edges present at test time, 3 % without).
 """
 from __future__ import annotations
 
@@ -142,8 +145,9 @@ class ESWNMatcher(nn.Module):
 
     def __init__(self, in_channels: int, radius: float = 0.5, split: int = 16, layers: int = 10,
                  channels: int = 16, max_neighbors=None, max_edges=None,
-                 memory_efficient: bool = False):
+                 memory_efficient: bool = False, train_negatives: int = 0):
         super().__init__()
+        self.train_negatives = train_negatives
         self.net = ESWN(in_channels, split=split, layers=layers, channels=channels,
                         radius=radius, max_neighbors=max_neighbors, max_edges=max_edges,
                         memory_efficient=memory_efficient)
@@ -160,11 +164,23 @@ class ESWNMatcher(nn.Module):
         n, m = fa.shape[1], fb.shape[1]
         xa, xb, pa, pb = self._flat(fa, fb)
         gs, gd = _flat_gt(gt, n, m, fa.device)
-        scores, edges = self.net(xa, xb, pa, pb, extra_edges=(gs, gd))
+        es, ed = gs, gd
+        if self.train_negatives > 0:
+            es, ed = self._with_negatives(gs, gd, fa.shape[0], n, m, fa.device)
+        scores, edges = self.net(xa, xb, pa, pb, extra_edges=(es, ed))
         loss, info = matching_nll(scores, edges, gs, gd)
         info = {"edges": int(edges.num_edges),
                 "edges_per_point": edges.num_edges / max(1, xa.shape[0])}
         return loss, info
+
+    def _with_negatives(self, gs, gd, b, n, m, device):
+        """gt pairs plus ``train_negatives`` random partners of every A point (same pair).
+        Without them every extra edge beyond r is a gt pair, and the matcher learns the
+        shortcut "distance > r means correct", which never occurs at test time."""
+        k = self.train_negatives
+        src = torch.arange(b * n, device=device).repeat_interleave(k)
+        dst = torch.randint(0, m, (b * n * k,), device=device) + (src // n) * m
+        return torch.cat([gs, src]), torch.cat([gd, dst])
 
     @torch.no_grad()
     def predict(self, fa, fb):

@@ -31,7 +31,7 @@ class TrainConfig:
     sinkhorn_iters: int = 20
     ds_temperature: float = 0.1
     eswn: Dict = dataclasses.field(default_factory=lambda: dict(
-        radius=0.5, split=16, layers=10, channels=16, max_neighbors=None))
+        radius=0.5, split=16, layers=10, channels=16, max_neighbors=None, train_negatives=16))
     tau: float = 0.1                 # IR / NFMR tolerance (shape radius 1)
     corr_tols: tuple = (0.0, 0.02, 0.04, 0.06, 0.08, 0.1)
     noise_sigmas: tuple = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
@@ -48,10 +48,11 @@ def cpu_config() -> TrainConfig:
     """Sized for <= 15 min on 2 CPU cores including 3 seeds and the sweeps. ESWN keeps at
     most 12 nearest neighbours within r per A point (``max_neighbors``): with the pure-CPU
     kernels a near-dense edge set early in training (untrained features are all alike)
-    would dominate the budget."""
+    would dominate the budget. ``train_negatives``: see matchers.ESWNMatcher."""
     return TrainConfig(
         data=DataConfig(n_points=128, dense_points=512, n_train=256, n_test=40),
-        eswn=dict(radius=0.5, split=16, layers=10, channels=16, max_neighbors=12))
+        eswn=dict(radius=0.5, split=16, layers=10, channels=16, max_neighbors=12,
+                  train_negatives=16))
 
 
 def gpu_config() -> TrainConfig:
@@ -70,7 +71,8 @@ def tiny_config() -> TrainConfig:
         name="tiny",
         data=DataConfig(n_points=48, dense_points=160, n_train=8, n_test=4),
         steps=2, batch=2, feat_channels=32, widths=(16, 16), knn=8, sinkhorn_iters=5,
-        eswn=dict(radius=0.5, split=8, layers=2, channels=8, max_neighbors=None),
+        eswn=dict(radius=0.5, split=8, layers=2, channels=8, max_neighbors=None,
+                  train_negatives=4),
         noise_sigmas=(0.0, 1.0), noise_pairs=2, eval_batch=4,
         sweep={"radius": [0.5, 1.0], "layers": [2], "split": [8]})
 

@@ -6,9 +6,11 @@
 // transposed once to (Cin, Cmid) so the innermost loop runs over contiguous output channels
 // (vectorised: y[:] += x[e,k] * wT[k,:]).
 //
-// float32 on a CPU with AVX2+FMA (picked at run time; the build itself targets the baseline ISA)
-// takes linear_max_f32_avx2 instead: the weight is transposed and zero-padded to (Cin, CmP),
-// CmP = Cmid rounded up to 8 lanes, and output channels are handled 32 at a time (4 ymm). For
+// float32 / float64 on a CPU with AVX2+FMA (picked at run time; the build itself targets the
+// baseline ISA) take linear_max_avx2 instead: the weight is transposed and zero-padded to
+// (Cin, CmP), CmP = Cmid rounded up to the lane count (8 float / 4 double), and output channels
+// are handled 4 ymm at a time (32 float / 16 double), the positions kept in lanes of the same
+// width as the values (int32 / int64) so one blend mask serves both. For
 // each row, y = fma(x[e,k], wT[k,:], y) for k ascending starting from y = bias (one rounding per
 // k), and the running max/argmax of the segment stays in registers (same select rule as
 // MaxReducer). Rows go two at a time (independent FMA chains), still updated in segment order;
@@ -110,133 +112,173 @@ bool use_avx2_fma() {
 
 #define ESWN_AVX2 __attribute__((target("avx2,fma"), always_inline)) inline
 
-// y[j] (lanes 8j..8j+7 of this 32-channel chunk) = bias + sum_k x[k] * w[k, :], k ascending.
-template <int NB>
-ESWN_AVX2 void lin_row_f32(const float* __restrict xr, const float* __restrict w,
-                           const float* __restrict bias, int64_t Cin, int64_t CmP, __m256* y) {
-  for (int j = 0; j < NB; ++j) y[j] = _mm256_loadu_ps(bias + 8 * j);
+// One ymm of outputs: 8 float lanes (positions tracked as int32 lanes) or 4 double lanes
+// (positions as int64 lanes), so positions and values blend with the same lane mask.
+struct SimdF32 {
+  using T = float;
+  using V = __m256;
+  using Pos = int32_t;
+  static constexpr int L = 8;
+  static ESWN_AVX2 V load(const T* p) { return _mm256_loadu_ps(p); }
+  static ESWN_AVX2 V bcast(const T* p) { return _mm256_broadcast_ss(p); }
+  static ESWN_AVX2 V fmadd(V a, V b, V c) { return _mm256_fmadd_ps(a, b, c); }
+  static ESWN_AVX2 V zero() { return _mm256_setzero_ps(); }
+  static ESWN_AVX2 V index(int64_t i) {
+    return _mm256_castsi256_ps(_mm256_set1_epi32(static_cast<int32_t>(i)));
+  }
+  // MaxReducer's rule: take a iff a > best, or a is NaN and best is not.
+  static ESWN_AVX2 void update(V& best, V& pos, V a, V idx) {
+    const V take = _mm256_or_ps(_mm256_cmp_ps(a, best, _CMP_GT_OQ),
+                                _mm256_and_ps(_mm256_cmp_ps(a, a, _CMP_UNORD_Q),
+                                              _mm256_cmp_ps(best, best, _CMP_ORD_Q)));
+    best = _mm256_blendv_ps(best, a, take);
+    pos = _mm256_blendv_ps(pos, idx, take);
+  }
+  static ESWN_AVX2 void store(T* b, Pos* q, V best, V pos) {
+    _mm256_storeu_ps(b, best);
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(q), _mm256_castps_si256(pos));
+  }
+};
+
+struct SimdF64 {
+  using T = double;
+  using V = __m256d;
+  using Pos = int64_t;
+  static constexpr int L = 4;
+  static ESWN_AVX2 V load(const T* p) { return _mm256_loadu_pd(p); }
+  static ESWN_AVX2 V bcast(const T* p) { return _mm256_broadcast_sd(p); }
+  static ESWN_AVX2 V fmadd(V a, V b, V c) { return _mm256_fmadd_pd(a, b, c); }
+  static ESWN_AVX2 V zero() { return _mm256_setzero_pd(); }
+  static ESWN_AVX2 V index(int64_t i) { return _mm256_castsi256_pd(_mm256_set1_epi64x(i)); }
+  static ESWN_AVX2 void update(V& best, V& pos, V a, V idx) {
+    const V take = _mm256_or_pd(_mm256_cmp_pd(a, best, _CMP_GT_OQ),
+                                _mm256_and_pd(_mm256_cmp_pd(a, a, _CMP_UNORD_Q),
+                                              _mm256_cmp_pd(best, best, _CMP_ORD_Q)));
+    best = _mm256_blendv_pd(best, a, take);
+    pos = _mm256_blendv_pd(pos, idx, take);
+  }
+  static ESWN_AVX2 void store(T* b, Pos* q, V best, V pos) {
+    _mm256_storeu_pd(b, best);
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(q), _mm256_castpd_si256(pos));
+  }
+};
+
+constexpr int kChunkVecs = 4;  // output channels per pass: 4 ymm (32 float / 16 double)
+
+// y[j] (lanes of vector j of this channel chunk) = bias + sum_k x[k] * w[k, :], k ascending.
+template <typename Sd, int NB>
+ESWN_AVX2 void lin_row(const typename Sd::T* __restrict xr, const typename Sd::T* __restrict w,
+                       const typename Sd::T* __restrict bias, int64_t Cin, int64_t CmP,
+                       typename Sd::V* y) {
+  for (int j = 0; j < NB; ++j) y[j] = Sd::load(bias + Sd::L * j);
   for (int64_t k = 0; k < Cin; ++k) {
-    const __m256 xk = _mm256_broadcast_ss(xr + k);
-    const float* __restrict wk = w + k * CmP;
-    for (int j = 0; j < NB; ++j) y[j] = _mm256_fmadd_ps(xk, _mm256_loadu_ps(wk + 8 * j), y[j]);
+    const typename Sd::V xk = Sd::bcast(xr + k);
+    const typename Sd::T* __restrict wk = w + k * CmP;
+    for (int j = 0; j < NB; ++j) y[j] = Sd::fmadd(xk, Sd::load(wk + Sd::L * j), y[j]);
   }
 }
 
-// Two rows at once (two independent FMA chains per lane block).
-template <int NB>
-ESWN_AVX2 void lin_row2_f32(const float* __restrict x0, const float* __restrict x1,
-                            const float* __restrict w, const float* __restrict bias, int64_t Cin,
-                            int64_t CmP, __m256* y0, __m256* y1) {
-  for (int j = 0; j < NB; ++j) y0[j] = y1[j] = _mm256_loadu_ps(bias + 8 * j);
+// Two rows at once (two independent FMA chains per vector), same arithmetic per row.
+template <typename Sd, int NB>
+ESWN_AVX2 void lin_row2(const typename Sd::T* __restrict x0, const typename Sd::T* __restrict x1,
+                        const typename Sd::T* __restrict w, const typename Sd::T* __restrict bias,
+                        int64_t Cin, int64_t CmP, typename Sd::V* y0, typename Sd::V* y1) {
+  for (int j = 0; j < NB; ++j) y0[j] = y1[j] = Sd::load(bias + Sd::L * j);
   for (int64_t k = 0; k < Cin; ++k) {
-    const __m256 a = _mm256_broadcast_ss(x0 + k);
-    const __m256 b = _mm256_broadcast_ss(x1 + k);
-    const float* __restrict wk = w + k * CmP;
+    const typename Sd::V a = Sd::bcast(x0 + k);
+    const typename Sd::V b = Sd::bcast(x1 + k);
+    const typename Sd::T* __restrict wk = w + k * CmP;
     for (int j = 0; j < NB; ++j) {
-      const __m256 wv = _mm256_loadu_ps(wk + 8 * j);
-      y0[j] = _mm256_fmadd_ps(a, wv, y0[j]);
-      y1[j] = _mm256_fmadd_ps(b, wv, y1[j]);
+      const typename Sd::V wv = Sd::load(wk + Sd::L * j);
+      y0[j] = Sd::fmadd(a, wv, y0[j]);
+      y1[j] = Sd::fmadd(b, wv, y1[j]);
     }
   }
-}
-
-// MaxReducer's rule: take a iff a > best, or a is NaN and best is not.
-ESWN_AVX2 void max_update_f32(__m256& best, __m256i& pos, __m256 a, __m256 idx) {
-  const __m256 gt = _mm256_cmp_ps(a, best, _CMP_GT_OQ);
-  const __m256 a_nan = _mm256_cmp_ps(a, a, _CMP_UNORD_Q);
-  const __m256 b_num = _mm256_cmp_ps(best, best, _CMP_ORD_Q);
-  const __m256 take = _mm256_or_ps(gt, _mm256_and_ps(a_nan, b_num));
-  best = _mm256_blendv_ps(best, a, take);
-  pos = _mm256_castps_si256(_mm256_blendv_ps(_mm256_castsi256_ps(pos), idx, take));
-}
-
-template <typename Rows>
-ESWN_AVX2 const float* row_ptr_f32(const Rows& rows, const float* xd, int64_t p, int64_t Cin) {
-  return xd + rows(p) * Cin;
 }
 
 // Prefetch the x row of position q (perm only; identity rows stream in order). The perm entry is
 // not range-checked here: a prefetch never faults, and the address is formed as an integer.
-template <typename Rows>
-ESWN_AVX2 void prefetch_row(const Rows& rows, const float* xd, int64_t q, int64_t E, int64_t Cin) {
+template <typename T, typename Rows>
+ESWN_AVX2 void prefetch_row(const Rows& rows, const T* xd, int64_t q, int64_t E, int64_t Cin) {
   if (!std::is_same<Rows, IdentityRows>::value && q < E) {
     const uintptr_t a = reinterpret_cast<uintptr_t>(xd) +
                         static_cast<uintptr_t>(rows.unchecked(q)) * static_cast<uintptr_t>(Cin) *
-                            sizeof(float);
+                            sizeof(T);
     __builtin_prefetch(reinterpret_cast<const void*>(a), 0, 3);
   }
 }
 
-// Max/argmax over positions [b, e) (non-empty, e - b <= INT32_MAX) of the NB*8 channels of one
-// chunk; writes the chunk's best values and positions (relative to b) to bbuf / pbuf.
-template <int NB, typename Rows>
-ESWN_AVX2 void lin_max_chunk_f32(const Rows& rows, int64_t b, int64_t e, const float* xd,
-                                 const float* w, const float* bias, int64_t Cin, int64_t CmP,
-                                 int64_t E, float* bbuf, int32_t* pbuf) {
+// Max/argmax over positions [b, e) (non-empty, e - b <= INT32_MAX) of the NB vectors of one
+// channel chunk; writes the chunk's best values and positions (relative to b) to bbuf / pbuf.
+template <typename Sd, int NB, typename Rows>
+ESWN_AVX2 void lin_max_chunk(const Rows& rows, int64_t b, int64_t e, const typename Sd::T* xd,
+                             const typename Sd::T* w, const typename Sd::T* bias, int64_t Cin,
+                             int64_t CmP, int64_t E, typename Sd::T* bbuf,
+                             typename Sd::Pos* pbuf) {
+  using V = typename Sd::V;
   constexpr int64_t kAhead = 12;
-  __m256 best[NB], y0[NB], y1[NB];
-  __m256i pos[NB];
+  V best[NB], pos[NB], y0[NB], y1[NB];
   for (int64_t q = b; q < std::min(e, b + kAhead); ++q) prefetch_row(rows, xd, q, E, Cin);
-  lin_row_f32<NB>(row_ptr_f32(rows, xd, b, Cin), w, bias, Cin, CmP, best);
-  for (int j = 0; j < NB; ++j) pos[j] = _mm256_setzero_si256();
+  lin_row<Sd, NB>(xd + rows(b) * Cin, w, bias, Cin, CmP, best);
+  for (int j = 0; j < NB; ++j) pos[j] = Sd::zero();  // position 0 (all-zero bits)
   int64_t p = b + 1;
   for (; p + 1 < e; p += 2) {
     prefetch_row(rows, xd, p + kAhead, E, Cin);
     prefetch_row(rows, xd, p + kAhead + 1, E, Cin);
-    const float* x0 = row_ptr_f32(rows, xd, p, Cin);
-    const float* x1 = row_ptr_f32(rows, xd, p + 1, Cin);
-    lin_row2_f32<NB>(x0, x1, w, bias, Cin, CmP, y0, y1);
-    const __m256 i0 = _mm256_castsi256_ps(_mm256_set1_epi32(static_cast<int32_t>(p - b)));
-    const __m256 i1 = _mm256_castsi256_ps(_mm256_set1_epi32(static_cast<int32_t>(p + 1 - b)));
+    const typename Sd::T* x0 = xd + rows(p) * Cin;
+    const typename Sd::T* x1 = xd + rows(p + 1) * Cin;
+    lin_row2<Sd, NB>(x0, x1, w, bias, Cin, CmP, y0, y1);
+    const V i0 = Sd::index(p - b);
+    const V i1 = Sd::index(p + 1 - b);
     for (int j = 0; j < NB; ++j) {
-      max_update_f32(best[j], pos[j], y0[j], i0);
-      max_update_f32(best[j], pos[j], y1[j], i1);
+      Sd::update(best[j], pos[j], y0[j], i0);
+      Sd::update(best[j], pos[j], y1[j], i1);
     }
   }
   if (p < e) {
-    lin_row_f32<NB>(row_ptr_f32(rows, xd, p, Cin), w, bias, Cin, CmP, y0);
-    const __m256 i0 = _mm256_castsi256_ps(_mm256_set1_epi32(static_cast<int32_t>(p - b)));
-    for (int j = 0; j < NB; ++j) max_update_f32(best[j], pos[j], y0[j], i0);
+    lin_row<Sd, NB>(xd + rows(p) * Cin, w, bias, Cin, CmP, y0);
+    const V i0 = Sd::index(p - b);
+    for (int j = 0; j < NB; ++j) Sd::update(best[j], pos[j], y0[j], i0);
   }
-  for (int j = 0; j < NB; ++j) {
-    _mm256_storeu_ps(bbuf + 8 * j, best[j]);
-    _mm256_storeu_si256(reinterpret_cast<__m256i*>(pbuf + 8 * j), pos[j]);
-  }
+  for (int j = 0; j < NB; ++j) Sd::store(bbuf + Sd::L * j, pbuf + Sd::L * j, best[j], pos[j]);
 }
 
-// Segments [s0, s1), float32. wp: weight transposed and zero-padded, (Cin, CmP); bp: bias padded.
-template <typename Seg, typename Rows>
-__attribute__((target("avx2,fma"))) void linear_max_f32_avx2(
-    const Seg& seg, const Rows& rows, const float* xd, const float* wp, const float* bp,
-    float* od, int64_t* ad, int64_t Cin, int64_t Cmid, int64_t CmP, int64_t E, int64_t s0,
-    int64_t s1) {
-  alignas(32) float bbuf[32];
-  alignas(32) int32_t pbuf[32];
+// Segments [s0, s1). wp: weight transposed and zero-padded, (Cin, CmP), CmP = Cmid rounded up to
+// Sd::L; bp: bias zero-padded to CmP.
+template <typename Sd, typename Seg, typename Rows>
+__attribute__((target("avx2,fma"))) void linear_max_avx2(
+    const Seg& seg, const Rows& rows, const typename Sd::T* xd, const typename Sd::T* wp,
+    const typename Sd::T* bp, typename Sd::T* od, int64_t* ad, int64_t Cin, int64_t Cmid,
+    int64_t CmP, int64_t E, int64_t s0, int64_t s1) {
+  using T = typename Sd::T;
+  constexpr int64_t W = kChunkVecs * Sd::L;
+  alignas(32) T bbuf[W];
+  alignas(32) typename Sd::Pos pbuf[W];
   for (int64_t s = s0; s < s1; ++s) {
     int64_t b, e;
     seg.bounds(s, b, e);
-    float* o = od + s * Cmid;
+    T* o = od + s * Cmid;
     int64_t* a = ad + s * Cmid;
     if (b == e) {
       for (int64_t c = 0; c < Cmid; ++c) {
-        o[c] = 0.f;
+        o[c] = T(0);
         a[c] = -1;
       }
       continue;
     }
-    for (int64_t c0 = 0; c0 < CmP; c0 += 32) {
-      const float* w = wp + c0;
-      const float* bias = bp + c0;
-      switch (std::min<int64_t>(4, (CmP - c0) / 8)) {
-        case 1: lin_max_chunk_f32<1>(rows, b, e, xd, w, bias, Cin, CmP, E, bbuf, pbuf); break;
-        case 2: lin_max_chunk_f32<2>(rows, b, e, xd, w, bias, Cin, CmP, E, bbuf, pbuf); break;
-        case 3: lin_max_chunk_f32<3>(rows, b, e, xd, w, bias, Cin, CmP, E, bbuf, pbuf); break;
-        default: lin_max_chunk_f32<4>(rows, b, e, xd, w, bias, Cin, CmP, E, bbuf, pbuf);
+    for (int64_t c0 = 0; c0 < CmP; c0 += W) {
+      const T* w = wp + c0;
+      const T* bias = bp + c0;
+      switch (std::min<int64_t>(kChunkVecs, (CmP - c0) / Sd::L)) {
+        case 1: lin_max_chunk<Sd, 1>(rows, b, e, xd, w, bias, Cin, CmP, E, bbuf, pbuf); break;
+        case 2: lin_max_chunk<Sd, 2>(rows, b, e, xd, w, bias, Cin, CmP, E, bbuf, pbuf); break;
+        case 3: lin_max_chunk<Sd, 3>(rows, b, e, xd, w, bias, Cin, CmP, E, bbuf, pbuf); break;
+        default: lin_max_chunk<Sd, 4>(rows, b, e, xd, w, bias, Cin, CmP, E, bbuf, pbuf);
       }
-      const int64_t n = std::min<int64_t>(32, Cmid - c0);
+      const int64_t n = std::min<int64_t>(W, Cmid - c0);
       for (int64_t j = 0; j < n; ++j) {
         o[c0 + j] = bbuf[j];
-        a[c0 + j] = rows.unchecked(b + pbuf[j]);
+        a[c0 + j] = rows.unchecked(b + static_cast<int64_t>(pbuf[j]));
       }
     }
   }
@@ -285,19 +327,23 @@ std::tuple<at::Tensor, at::Tensor> linear_segment_max_cpu(
 #ifdef ESWN_LSM_AVX2
     // The AVX2 kernel tracks positions as int32: segments of 2^31 rows or more (E >= 2^31) take
     // the generic path.
-    if (std::is_same<scalar_t, float>::value && use_avx2_fma() && E <= INT32_MAX) {
-      const int64_t CmP = divup(Cmid, 8) * 8;
-      at::Tensor wpad = at::zeros({Cin, CmP}, x.options().dtype(at::kFloat));
+    if ((std::is_same<scalar_t, float>::value || std::is_same<scalar_t, double>::value) &&
+        use_avx2_fma() && E <= INT32_MAX) {
+      using Sd = typename std::conditional<std::is_same<scalar_t, float>::value, SimdF32,
+                                           SimdF64>::type;
+      using T = typename Sd::T;
+      const int64_t CmP = divup(Cmid, Sd::L) * Sd::L;
+      at::Tensor wpad = at::zeros({Cin, CmP}, x.options());
       wpad.narrow(1, 0, Cmid).copy_(weight_in.t());
-      at::Tensor bpad = at::zeros({CmP}, x.options().dtype(at::kFloat));
+      at::Tensor bpad = at::zeros({CmP}, x.options());
       bpad.narrow(0, 0, Cmid).copy_(bias_in);
-      const float* wp = wpad.data_ptr<float>();
-      const float* bp = bpad.data_ptr<float>();
-      const float* xf = reinterpret_cast<const float*>(xd);
-      float* of = reinterpret_cast<float*>(od);
+      const T* wp = reinterpret_cast<const T*>(wpad.data_ptr());
+      const T* bp = reinterpret_cast<const T*>(bpad.data_ptr());
+      const T* xt = reinterpret_cast<const T*>(xd);
+      T* ot = reinterpret_cast<T*>(od);
       with_segments(ptr, perm, E, [&](const auto& seg, const auto& rows) {
         at::parallel_for(0, S, segment_grain(E, S, Cin * Cmid + Cmid), [&](int64_t s0, int64_t s1) {
-          linear_max_f32_avx2(seg, rows, xf, wp, bp, of, ad, Cin, Cmid, CmP, E, s0, s1);
+          linear_max_avx2<Sd>(seg, rows, xt, wp, bp, ot, ad, Cin, Cmid, CmP, E, s0, s1);
         });
       });
       return;

@@ -9,7 +9,8 @@
 // Backward, per segment: one reduction then one elementwise walk:
 //   softmax: grad_x = out * (grad_out - sum_seg(grad_out * out))
 //   log:     grad_x = grad_out - exp(out) * sum_seg(grad_out)
-// Rows in no segment (only possible when perm is given and is not onto) get 0.
+// Rows in no segment (only possible when perm is given and is not onto) get 0, cleared after
+// the kernel by zero_unmapped_rows (the output is not zero-filled first).
 // The backward's exp(out) is computed by at::exp beforehand (vectorised); the forward's
 // exp(x - max) needs the per-segment shift and uses std::exp in the kernel.
 //
@@ -25,8 +26,11 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <atomic>
 #include <cmath>
 #include <cstdlib>
+#include <cstring>
+#include <memory>
 #include <type_traits>
 #include <vector>
 
@@ -43,6 +47,34 @@ namespace cpu {
 
 
 namespace {
+
+// perm given: a row that no position maps to (perm not onto) is in no segment and must be 0;
+// every other row is written by the kernel. Cheaper than zero-filling the whole output first
+// (one byte a row, and normally nothing to clear). Runs after the kernel, which has range-checked
+// every perm entry (out-of-range entries are skipped here all the same).
+void zero_unmapped_rows(const at::Tensor& perm, at::Tensor& out) {
+  const int64_t E = out.size(0);
+  if (E == 0) return;
+  const size_t row_bytes = static_cast<size_t>(out.size(1)) * out.element_size();
+  std::unique_ptr<std::atomic<uint8_t>[]> seen(new std::atomic<uint8_t>[E]());
+  std::atomic<uint8_t>* sd = seen.get();
+  dispatch_index(perm.scalar_type(), "perm", [&](auto tag) {
+    using perm_t = decltype(tag);
+    const perm_t* pd = perm.data_ptr<perm_t>();
+    at::parallel_for(0, E, 65536, [&](int64_t p0, int64_t p1) {
+      for (int64_t p = p0; p < p1; ++p) {
+        const int64_t r = static_cast<int64_t>(pd[p]);
+        if (r >= 0 && r < E) sd[r].store(1, std::memory_order_relaxed);
+      }
+    });
+  });
+  char* od = static_cast<char*>(out.data_ptr());
+  at::parallel_for(0, E, 65536, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      if (sd[r].load(std::memory_order_relaxed) == 0) std::memset(od + r * row_bytes, 0, row_bytes);
+    }
+  });
+}
 
 #ifdef ESWN_SMX_AVX2
 bool use_avx2_fma() {
@@ -100,13 +132,13 @@ ESWN_AVX2 void store8(float* p, __m256 v, bool full, __m256i mask) {
   }
 }
 
-template <typename Rows>
+template <int RW = 0, typename Rows>
 ESWN_AVX2 void prefetch_row(const Rows& rows, const float* xd, int64_t q, int64_t E, int64_t C) {
   if (!std::is_same<Rows, IdentityRows>::value && q < E) {
     const uintptr_t a = reinterpret_cast<uintptr_t>(xd) +
                         static_cast<uintptr_t>(rows.unchecked(q)) * static_cast<uintptr_t>(C) *
                             sizeof(float);
-    __builtin_prefetch(reinterpret_cast<const void*>(a), 0, 3);
+    __builtin_prefetch(reinterpret_cast<const void*>(a), RW, 3);
   }
 }
 
@@ -123,7 +155,10 @@ __attribute__((target("avx2,fma"))) void softmax_f32_avx2(const Seg& seg, const 
     int64_t b, e;
     seg.bounds(s, b, e);
     if (b == e) continue;
-    for (int64_t q = b; q < std::min(e, b + kAhead); ++q) prefetch_row(rows, xd, q, E, C);
+    for (int64_t q = b; q < std::min(e, b + kAhead); ++q) {
+      prefetch_row(rows, xd, q, E, C);
+      prefetch_row<1>(rows, od, q, E, C);
+    }
     // 1. shift: max, NaN propagating; 0 where not finite. (perm entries checked here)
     {
       const float* xr = xd + rows(b) * C;
@@ -131,6 +166,7 @@ __attribute__((target("avx2,fma"))) void softmax_f32_avx2(const Seg& seg, const 
     }
     for (int64_t p = b + 1; p < e; ++p) {
       prefetch_row(rows, xd, p + kAhead, E, C);
+      prefetch_row<1>(rows, od, p + kAhead, E, C);
       const float* xr = xd + rows(p) * C;
       for (int64_t c = 0; c < C; c += 8) {
         const __m256 a = load8(xr + c, c + 8 <= C, tmask);
@@ -199,11 +235,13 @@ __attribute__((target("avx2,fma"))) void softmax_backward_f32_avx2(
     for (int64_t q = b; q < std::min(e, b + kAhead); ++q) {
       prefetch_row(rows, gd, q, E, C);
       prefetch_row(rows, yd, q, E, C);
+      prefetch_row<1>(rows, gxd, q, E, C);
     }
     // sum_seg(grad_out) (log) or sum_seg(grad_out * out), in segment order
     for (int64_t p = b; p < e; ++p) {
       prefetch_row(rows, gd, p + kAhead, E, C);
       prefetch_row(rows, yd, p + kAhead, E, C);
+      prefetch_row<1>(rows, gxd, p + kAhead, E, C);
       const int64_t row = rows(p);
       const float* g = gd + row * C;
       const float* y = yd + row * C;
@@ -249,7 +287,7 @@ at::Tensor segment_softmax_cpu(const at::Tensor& x_in, const at::Tensor& ptr_in,
   const int64_t E = x.size(0);
   const int64_t C = x.size(1);
   const int64_t S = ptr.numel() - 1;
-  at::Tensor out = perm.has_value() ? at::zeros_like(x) : at::empty_like(x);
+  at::Tensor out = at::empty_like(x);
 
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(),
                                   "segment_softmax_cpu", [&] {
@@ -324,6 +362,7 @@ at::Tensor segment_softmax_cpu(const at::Tensor& x_in, const at::Tensor& ptr_in,
       });
     });
   });
+  if (perm.has_value()) zero_unmapped_rows(*perm, out);
   return out;
 }
 
@@ -346,7 +385,7 @@ at::Tensor segment_softmax_backward_cpu(const at::Tensor& grad_out_in, const at:
   const int64_t E = out.size(0);
   const int64_t C = out.size(1);
   const int64_t S = ptr.numel() - 1;
-  at::Tensor grad_x = perm.has_value() ? at::zeros_like(out) : at::empty_like(out);
+  at::Tensor grad_x = at::empty_like(out);
 
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(),
                                   "segment_softmax_backward_cpu", [&] {
@@ -414,6 +453,7 @@ at::Tensor segment_softmax_backward_cpu(const at::Tensor& grad_out_in, const at:
       });
     });
   });
+  if (perm.has_value()) zero_unmapped_rows(*perm, grad_x);
   return grad_x;
 }
 

@@ -153,6 +153,7 @@ class _Recompute(torch.autograd.Function):
 def recompute(fn, *tensors):
     """Apply ``fn(*tensors, update_stats=...)`` through :class:`_Recompute` when gradients are
     needed; plainly otherwise."""
-    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+    compiling = getattr(torch.compiler, "is_compiling", lambda: False)()
+    if not compiling and torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return _Recompute.apply(fn, *tensors)
     return fn(*tensors, update_stats=True)

@@ -24,6 +24,9 @@ def argmax_matches(scores: Tensor, edges: EdgeSet, mutual: bool = False) -> Tupl
     with trusted_indices():
         _, arg_a = _ops.segment_max(scores.detach(), edges.row_ptr)
         _, arg_b = _ops.segment_max(scores.detach(), edges.col_ptr, edges.col_perm)
+    if edges.num_edges == 0:
+        return (torch.full((edges.num_a,), -1, dtype=torch.long, device=scores.device),
+                torch.full((edges.num_b,), -1, dtype=torch.long, device=scores.device))
     match_a = torch.where(arg_a >= 0, edges.dst[arg_a.clamp(min=0)], torch.full_like(arg_a, -1))
     match_b = torch.where(arg_b >= 0, edges.src[arg_b.clamp(min=0)], torch.full_like(arg_b, -1))
     if mutual:
