@@ -1,6 +1,7 @@
 """Timing helpers shared by the GPU benchmarks: CUDA-event medians and the copy ceiling."""
 from __future__ import annotations
 
+import os
 import statistics
 import subprocess
 import time
@@ -46,8 +47,9 @@ def peak_extra(fn):
 
 
 def meta():
+    commit = os.environ.get("ESWN_COMMIT")
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+        commit = commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                                 text=True).stdout.strip() or "unknown"
     except Exception:
         commit = "unknown"

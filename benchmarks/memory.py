@@ -99,6 +99,8 @@ def peak_bytes(model, fa, fb, device):
 
 
 def commit():
+    if os.environ.get("ESWN_COMMIT"):
+        return os.environ["ESWN_COMMIT"]
     try:
         return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"],
                                        cwd=os.path.dirname(__file__), text=True,
