@@ -83,7 +83,7 @@ def make_inputs(B, N, M, D, C, k, seed=0):
 
 
 def rss_peak_child(which, B, N, M, D, k):
-    """Peak RSS growth (bytes) of one radius selection in a fresh process."""
+    """Peak RSS growth (bytes, VmHWM after a reset) of one radius selection in a fresh process."""
     code = f"""
 import resource, sys, torch
 sys.path.insert(0, {os.path.dirname(os.path.dirname(os.path.abspath(__file__)))!r})
@@ -95,14 +95,21 @@ import eswn_ops, gc
 gc.collect()
 small = eswn_ops.radius_edges(xa[:8], xb[:8], torch.tensor([0, 8]), torch.tensor([0, 8]), r)
 m.torch_radius(xa[:8], xb[:8], 1, 8, 8, r)
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1]) * 1024
+# reset the high-water mark (Linux: writing 5 to clear_refs resets VmHWM) so that the setup's
+# own peak does not hide the op's
+open("/proc/self/clear_refs", "w").write("5")
+base = status("VmRSS:")
 if {which!r} == "eswn":
     out = eswn_ops.radius_edges(xa, xb, pa, pb, r)
 else:
     out = m.torch_radius(xa, xb, {B}, {N}, {M}, r)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+peak = status("VmHWM:") - base
 out_bytes = sum(t.numel() * t.element_size() for t in out)
-print(f"{{(peak - base) * 1024}} {{out_bytes}} {{out[0].numel()}}")
+print(f"{{peak}} {{out_bytes}} {{out[0].numel()}}")
 """
     env = dict(os.environ, ESWN_OPS_QUIET="1")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
