@@ -231,6 +231,14 @@ class ESWN(nn.Module):
             return None
         if self.fused == "auto" and like.device.type != "cuda":
             return None
+        from eswn_ops.nn.sync import is_sync, sync_active
+
+        if sync_active() and any(is_sync(layer.bn_a) for layer in self.layers):
+            # the fused layer keeps its BatchNorm statistics on the device; synchronised
+            # BatchNorm over processes needs the composition (eswn_ops.nn.sync)
+            if self.fused is True:
+                raise RuntimeError("fused=True cannot synchronise BatchNorm across processes")
+            return None
         from eswn_ops._lib import get_backend, triton_available
 
         if self.fused == "auto" and get_backend() in ("reference", "compiled"):
