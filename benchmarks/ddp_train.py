@@ -107,21 +107,19 @@ def main():
         ddp.zero_grad(set_to_none=True)
     opt = torch.optim.Adam(ddp.parameters(), lr=1e-3)
     local = [shard(b) for b in batches]
-    for i in range(3):  # warm-up
-        opt.zero_grad(set_to_none=True)
-        step(ddp, local[i % 2])
-        opt.step()
-    if use_cuda:
-        torch.cuda.synchronize()
-    dist.barrier()
+
+    def train(steps):  # optimiser steps, then wait for every rank's device work
+        for i in range(steps):
+            opt.zero_grad(set_to_none=True)
+            step(ddp, local[i % 2])
+            opt.step()
+        if use_cuda:
+            torch.cuda.synchronize()
+        dist.barrier()
+
+    train(3)  # warm-up
     t0 = time.perf_counter()
-    for i in range(args.steps):
-        opt.zero_grad(set_to_none=True)
-        step(ddp, local[i % 2])
-        opt.step()
-    if use_cuda:
-        torch.cuda.synchronize()
-    dist.barrier()
+    train(args.steps)
     dt = time.perf_counter() - t0
     pairs_per_s = args.steps * B * world / dt
     if rank == 0:

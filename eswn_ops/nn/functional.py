@@ -61,20 +61,11 @@ class TorchOps:
         return (sums / counts[:, None]).index_select(0, s.index)
 
 
-def batch_norm(v: Tensor, bn: torch.nn.BatchNorm1d, weight: Tensor, bias: Tensor,
-               update_stats: bool) -> Tensor:
+def local_batch_norm(v: Tensor, bn: torch.nn.BatchNorm1d, weight: Tensor, bias: Tensor,
+                     update_stats: bool) -> Tensor:
     """nn.BatchNorm1d's forward over the edge dimension (weight/bias passed explicitly),
     optionally without touching its running statistics: the recomputation in backward must
-    not count a batch twice.
-
-    A BatchNorm flagged by ``eswn_ops.nn.sync.convert_sync_batchnorm`` (or an nn.SyncBatchNorm)
-    takes its statistics over the edges of every process when a process group is initialised
-    (``eswn_ops.nn.sync.sync_batch_norm``)."""
-    if (getattr(bn, "eswn_sync", False) or isinstance(bn, torch.nn.SyncBatchNorm)) and \
-            torch.distributed.is_available() and torch.distributed.is_initialized():
-        from eswn_ops.nn.sync import sync_batch_norm
-
-        return sync_batch_norm(v, bn, weight, bias, update_stats)
+    not count a batch twice. Statistics of this process only."""
     if bn.training or not bn.track_running_stats:
         if update_stats and bn.track_running_stats:
             bn.num_batches_tracked.add_(1)
@@ -86,6 +77,17 @@ def batch_norm(v: Tensor, bn: torch.nn.BatchNorm1d, weight: Tensor, bias: Tensor
                                 factor, bn.eps)
         return F.batch_norm(v, None, None, weight, bias, True, 0.0, bn.eps)
     return F.batch_norm(v, bn.running_mean, bn.running_var, weight, bias, False, 0.0, bn.eps)
+
+
+def batch_norm(v: Tensor, bn: torch.nn.BatchNorm1d, weight: Tensor, bias: Tensor,
+               update_stats: bool) -> Tensor:
+    """:func:`local_batch_norm`, except that a BatchNorm flagged by
+    ``eswn_ops.nn.sync.convert_sync_batchnorm`` (or an nn.SyncBatchNorm) takes its statistics
+    over the edges of every process when a process group is initialised
+    (``eswn_ops.nn.sync.sync_batch_norm``)."""
+    if _sync.is_sync(bn) and _sync.sync_active():
+        return _sync.sync_batch_norm(v, bn, weight, bias, update_stats)
+    return local_batch_norm(v, bn, weight, bias, update_stats)
 
 
 def weave_stream(z: Tensor, s: Stream, w1: Tensor, b1: Tensor, w2: Tensor, b2: Tensor,
@@ -157,3 +159,8 @@ def recompute(fn, *tensors):
     if not compiling and torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return _Recompute.apply(fn, *tensors)
     return fn(*tensors, update_stats=True)
+
+
+# Last: eswn_ops.nn.sync builds on local_batch_norm above, so it can only be imported once that
+# is defined (a module-level import keeps torch.compile from tracing an import per call).
+from eswn_ops.nn import sync as _sync  # noqa: E402

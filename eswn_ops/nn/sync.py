@@ -38,6 +38,8 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from eswn_ops.nn.functional import local_batch_norm
+
 __all__ = ["sync_batch_norm", "convert_sync_batchnorm", "is_sync", "sync_active"]
 
 _FLAG = "eswn_sync"
@@ -162,23 +164,6 @@ class _SyncBatchNormFn(torch.autograd.Function):
         return gv, gw, gb, None, None, None, None, None, None, None
 
 
-def _local_batch_norm(v: Tensor, bn: nn.Module, weight: Optional[Tensor],
-                      bias: Optional[Tensor], update_stats: bool) -> Tensor:
-    """The unsynchronised BatchNorm (the behaviour of functional.batch_norm without sync)."""
-    F = torch.nn.functional
-    if bn.training or not bn.track_running_stats:
-        if update_stats and bn.track_running_stats:
-            bn.num_batches_tracked.add_(1)
-            if bn.momentum is None:
-                factor = 1.0 / float(bn.num_batches_tracked)
-            else:
-                factor = bn.momentum
-            return F.batch_norm(v, bn.running_mean, bn.running_var, weight, bias, True,
-                                factor, bn.eps)
-        return F.batch_norm(v, None, None, weight, bias, True, 0.0, bn.eps)
-    return F.batch_norm(v, bn.running_mean, bn.running_var, weight, bias, False, 0.0, bn.eps)
-
-
 def sync_batch_norm(v: Tensor, bn: nn.Module, weight: Optional[Tensor], bias: Optional[Tensor],
                     update_stats: bool, group=None) -> Tensor:
     """``eswn_ops.nn.functional.batch_norm`` with the statistics taken over the edges of every
@@ -190,9 +175,9 @@ def sync_batch_norm(v: Tensor, bn: nn.Module, weight: Optional[Tensor], bias: Op
     happens. Without an initialised process group this is the plain batch_norm.
     """
     if not sync_active():
-        return _local_batch_norm(v, bn, weight, bias, update_stats)
+        return local_batch_norm(v, bn, weight, bias, update_stats)
     if not (bn.training or not bn.track_running_stats):
-        return _local_batch_norm(v, bn, weight, bias, update_stats)
+        return local_batch_norm(v, bn, weight, bias, update_stats)
     if v.dim() != 2:
         raise ValueError(f"v must be (E, C), got shape {tuple(v.shape)}")
     if group is None:
