@@ -43,8 +43,25 @@ def profile(model, step, label, rows=12):
     with prof(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as p:
         step()
         torch.cuda.synchronize()
-    print(f"\n--- profile: {label}")
-    print(p.key_averages().table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=60))
+    print(f"\n--- profile: {label} (by GPU time)")
+    ka = p.key_averages()
+    print(ka.table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=60))
+    print(f"--- profile: {label} (by CPU self time)")
+    print(ka.table(sort_by="self_cpu_time_total", row_limit=rows, max_name_column_width=60))
+    # where the wall time goes: edge selection alone, forward alone, forward + backward
+    fa, fb = model._bench_inputs
+    with torch.no_grad():
+        sel = cuda_time(lambda: model.select_edges(*_flat(fa, fb)), warmup=2, repeats=10)
+    fwd = cuda_time(lambda: model(fa, fb), warmup=2, repeats=10)
+    full = cuda_time(step, warmup=2, repeats=10)
+    print(f"--- breakdown ms: select_edges {sel:.2f}, forward {fwd:.2f}, fwd+bwd {full:.2f}")
+
+
+def _flat(fa, fb):
+    from eswn_ops import pad_to_flat
+
+    (xa, pa), (xb, pb) = pad_to_flat(fa), pad_to_flat(fb)
+    return xa, xb, pa, pb
 
 
 def main(argv=None):
@@ -77,6 +94,8 @@ def main(argv=None):
         torch.manual_seed(0)
         model = ESWN(args.in_channels, split=16, layers=args.layers, channels=args.channels,
                      radius=r, **kw).to(dev).train()
+
+        model._bench_inputs = (fa, fb)
 
         def step():
             out = model(fa, fb)

@@ -146,22 +146,31 @@ class _Net(torch.nn.Module):
         return (s.sin() + s * s).mean()
 
 
-def _net_inputs(seed, na, nb):
+def _net_inputs(seed, na, nb, device="cpu"):
     g = torch.Generator().manual_seed(seed)
     fa = torch.randn(sum(na), 24, generator=g, dtype=torch.float64)
     fb = torch.randn(sum(nb), 24, generator=g, dtype=torch.float64)
     pa = torch.tensor([0] + list(torch.tensor(na).cumsum(0)))
     pb = torch.tensor([0] + list(torch.tensor(nb).cumsum(0)))
-    return fa, fb, pa, pb
+    return tuple(t.to(device) for t in (fa, fb, pa, pb))
 
 
+_DEVICES = [
+    "cpu",
+    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
+                                                  reason="no CUDA device")),
+]
+
+
+@pytest.mark.parametrize("device", _DEVICES)
 @pytest.mark.parametrize("memory_efficient", [True, False], ids=["recompute", "plain"])
-def test_eswn_model_compiles_and_trains_like_eager(memory_efficient):
+def test_eswn_model_compiles_and_trains_like_eager(memory_efficient, device):
     """torch.compile(model) (graph breaks allowed between edge selection and scoring), four SGD
     steps on inputs with different edge counts: losses, every gradient (parameters and input)
-    and the BatchNorm running statistics equal eager's."""
+    and the BatchNorm running statistics equal eager's. On CUDA the model runs the default
+    CUDA path (compiled kernels, the fused Triton weaving layer where it applies)."""
     torch.manual_seed(0)
-    eager = _Net(memory_efficient).double()
+    eager = _Net(memory_efficient).double().to(device)
     comp_model = copy.deepcopy(eager)
     comp = torch.compile(comp_model, dynamic=True, backend=BACKEND)
     opt_e = torch.optim.SGD(eager.parameters(), lr=0.05)
@@ -169,7 +178,7 @@ def test_eswn_model_compiles_and_trains_like_eager(memory_efficient):
     edges = set()
     for step, (na, nb) in enumerate([([7, 9], [9, 9]), ([6, 11], [8, 12]), ([10, 5], [9, 6]),
                                      ([8, 8], [8, 8])]):
-        fa, fb, pa, pb = _net_inputs(step, na, nb)
+        fa, fb, pa, pb = _net_inputs(step, na, nb, device)
         with torch.no_grad():
             edges.add(eager.eswn.select_edges(eager.proj(fa), eager.proj(fb), pa, pb)[0]
                       .num_edges)

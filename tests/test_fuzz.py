@@ -464,3 +464,16 @@ def test_fuzz_segment_ops(case):
 @given(case=radius_cases("cpu"))
 def test_fuzz_radius_edges(case):
     check_radius_case(case)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("backend", ["compiled", "triton"])
+def test_fuzz_cuda(backend):
+    """The same generators against the CUDA tensors (GPU suite): every case gives the CPU
+    reference's answer or a clear exception, on the compiled CUDA kernels and on Triton."""
+    if backend == "compiled" and not eswn_ops.compiled_has_cuda():
+        pytest.skip("compiled CUDA kernels not built")
+    if backend == "triton" and not eswn_ops.triton_available():
+        pytest.skip("triton not available")
+    with eswn_ops.backend(backend):
+        run_fuzz("cuda")
