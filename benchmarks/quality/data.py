@@ -246,14 +246,26 @@ def make_pair(rng, cfg: DataConfig, want: str = "any", max_tries: int = 200) -> 
     }
 
 
-def _rng(cfg: DataConfig, name: str, i: int):
+def _rng(cfg: DataConfig, name: str, i: int, attempt: int = 0):
     tag = {"train": 1, "match": 2, "lomatch": 3}[name]
-    return np.random.default_rng([cfg.seed, tag, i])
+    # attempt 0 keeps the original seeding, so pairs that never needed a retry are unchanged
+    return np.random.default_rng([cfg.seed, tag, i] + ([attempt] if attempt else []))
 
 
-def make_split(cfg: DataConfig, name: str, count: int) -> List[Dict]:
+def make_split(cfg: DataConfig, name: str, count: int, attempts: int = 20) -> List[Dict]:
     want = "any" if name == "train" else name
-    return [make_pair(_rng(cfg, name, i), cfg, want) for i in range(count)]
+    out = []
+    for i in range(count):
+        # some (shape, first view, crop size) draws can never reach the wanted overlap band
+        # (e.g. a thin shape whose crops overlap all-or-little): draw a new pair instead
+        for attempt in range(attempts):
+            try:
+                out.append(make_pair(_rng(cfg, name, i, attempt), cfg, want))
+                break
+            except RuntimeError:
+                if attempt == attempts - 1:
+                    raise
+    return out
 
 
 def make_dataset(cfg: DataConfig) -> Dict[str, List[Dict]]:

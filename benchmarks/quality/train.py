@@ -56,13 +56,16 @@ def cpu_config() -> TrainConfig:
 
 
 def gpu_config() -> TrainConfig:
+    """Larger than the CPU default (4x the points, 5x the steps, twice the batch and the
+    extractor width, the pure radius rule with no neighbour cap, D_s up to 64) and sized to
+    finish in about 5 minutes on one H100/H200 with 8 worker processes sharing the card."""
     return TrainConfig(
         name="gpu",
-        data=DataConfig(n_points=512, dense_points=2048, n_train=2000, n_test=150),
-        steps=4000, batch=8, feat_channels=256, widths=(64, 64, 128, 256),
-        sinkhorn_iters=100, noise_pairs=100, eval_batch=8,
+        data=DataConfig(n_points=512, dense_points=2048, n_train=1000, n_test=100),
+        steps=1000, batch=8, feat_channels=128, widths=(64, 64, 128),
+        sinkhorn_iters=50, noise_pairs=50, eval_batch=8,
         sweep={"radius": [0.1, 0.5, 1.0], "layers": [6, 8, 10], "split": [4, 16, 64]},
-        sweep_seeds=3, device="cuda", threads=4)
+        sweep_seeds=1, device="cuda", threads=2)
 
 
 def tiny_config() -> TrainConfig:
