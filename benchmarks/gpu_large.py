@@ -21,13 +21,17 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 import traceback
 
 import torch
 
-import eswn_ops
+# run as a script from the repository root (a source checkout with the extension built in place)
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import eswn_ops  # noqa: E402
 
 FAILURES: list = []
 

@@ -232,3 +232,42 @@ def test_score_edges_fullgraph(memory_efficient, monkeypatch):
     g2 = torch.autograd.grad(got.sin().sum(), [fa, *m2.parameters()])
     for u, v in zip(g2, g1):
         torch.testing.assert_close(u, v, rtol=1e-9, atol=1e-11)
+
+
+class _FusedNet(torch.nn.Module):
+    """_Net with the fused Triton weaving layer forced (fused=True): on CPU it runs under the
+    Triton interpreter, on CUDA compiled."""
+
+    def __init__(self):
+        super().__init__()
+        self.proj = torch.nn.Linear(24, 24)
+        self.eswn = ESWN(24, split=8, layers=2, channels=8, radius=1.2, fused=True)
+
+    def forward(self, fa, fb, pa, pb):
+        s = self.eswn(self.proj(fa), self.proj(fb), pa, pb).scores
+        return (s.sin() + s * s).mean()
+
+
+@pytest.mark.skipif(not eswn_ops.triton_available(), reason="triton not available")
+@pytest.mark.parametrize("device", _DEVICES)
+def test_fused_layer_model_compiles_and_trains_like_eager(device):
+    """A compiled model whose weaving layers are the fused Triton layer (which runs eagerly
+    between the compiled regions, see eswn_ops.triton.weave._run_fused): losses and every
+    gradient equal eager's over steps with different edge counts."""
+    torch.manual_seed(0)
+    eager = _FusedNet().double().to(device)
+    comp_model = copy.deepcopy(eager)
+    comp = torch.compile(comp_model, dynamic=True, backend=BACKEND)
+    for step, (na, nb) in enumerate([([7, 9], [9, 9]), ([6, 11], [8, 12])]):
+        fa, fb, pa, pb = _net_inputs(step, na, nb, device)
+        le = eager(fa, fb, pa, pb)
+        le.backward()
+        lc = comp(fa, fb, pa, pb)
+        lc.backward()
+        torch.testing.assert_close(lc, le, rtol=1e-10, atol=1e-12)
+        for (n, pe), pc in zip(eager.named_parameters(), comp_model.parameters()):
+            torch.testing.assert_close(pc.grad, pe.grad, rtol=1e-9, atol=1e-11, msg=n)
+        eager.zero_grad()
+        comp_model.zero_grad()
+    for (n, be), bc in zip(eager.named_buffers(), comp_model.buffers()):
+        torch.testing.assert_close(bc, be, rtol=1e-10, atol=1e-12, msg=n)

@@ -168,3 +168,154 @@ def known_zero(n) -> bool:
 
 def any_zero(*ns) -> bool:
     return any(known_zero(n) for n in ns)
+
+
+# ----------------------------------------------------------------------------------------
+# v2 segment kernels: several segments per program (issue 5). Host helpers are plain Python
+# (triton.cdiv / triton.next_power_of_2 are constexpr_functions, ~2-5 us per host call).
+# ----------------------------------------------------------------------------------------
+_INT32_LIMIT = 2 ** 31
+FORCE_INT64 = False  # tests: take the int64-offset code path at small sizes
+
+
+def cdiv(a, b):
+    """ceil(a / b) for ints or SymInts (no triton constexpr_function overhead)."""
+    return (a + b - 1) // b
+
+
+def pow2(n: int) -> int:
+    """Smallest power of two >= n (n >= 1), plain Python."""
+    n = int(n)
+    return 1 if n <= 1 else 1 << (n - 1).bit_length()
+
+
+def fits_int32(*extents) -> bool:
+    """True when every extent is a concrete int and their product is < 2**31, so element
+    offsets can be computed in int32. Symbolic sizes (torch.compile) answer False: int64."""
+    if FORCE_INT64:
+        return False
+    p = 1
+    for n in extents:
+        if not isinstance(n, int):
+            return False
+        p *= max(n, 1)
+    return p < _INT32_LIMIT
+
+
+def seg_tile(cfg: dict, C, E, S, has_perm: bool, min_c: int = 1):
+    """(SEGS, BLOCK_R, BLOCK_C, num_warps) of the v2 segment kernels from a CONFIG entry.
+
+    cfg keys: ``budget`` (elements of the (SEGS, BLOCK_R, BLOCK_C) tile), ``row_factor``
+    (BLOCK_R = pow2(avg segment length * row_factor), clamped to [min_r, max_r]), ``max_segs``,
+    ``num_warps``, ``max_c`` (channel block cap). Only host ints are read (E / S concrete);
+    symbolic sizes use ``default_r``.
+    """
+    key = (tuple(cfg.values()), C if isinstance(C, int) else None,
+           E if isinstance(E, int) else None, S if isinstance(S, int) else None, has_perm, min_c)
+    got = _SEG_TILE_CACHE.get(key)
+    if got is not None:
+        return got
+    bc = max(min_c, min(pow2(max(int(C), 1)), cfg.get("max_c", MAX_BLOCK_C)))
+    if isinstance(E, int) and isinstance(S, int) and S > 0:
+        avg = max(E / S, 1.0)
+        br = pow2(int(avg * cfg.get("row_factor", 1.0) + 0.999))
+    else:
+        br = cfg.get("default_r", 32)
+    br = max(cfg.get("min_r", 4), min(br, cfg.get("max_r", 64)))
+    segs = max(1, min(cfg.get("max_segs", 16), cfg.get("budget", 4096) // (br * bc)))
+    segs = 1 << (segs.bit_length() - 1)  # power of two
+    # keep at least ~2 programs per SM-ish when S is small (S concrete only)
+    if isinstance(S, int):
+        while segs > 1 and cdiv(S, segs) < cfg.get("min_programs", 264):
+            segs //= 2
+    out = (segs, br, bc, cfg.get("num_warps", 4))
+    if len(_SEG_TILE_CACHE) > 4096:
+        _SEG_TILE_CACHE.clear()
+    _SEG_TILE_CACHE[key] = out
+    return out
+
+
+_SEG_TILE_CACHE: dict = {}
+
+
+@triton.jit
+def seg_group(ptr_ptr, S, P, SEGS: tl.constexpr, IDX64: tl.constexpr):
+    """Segments pid*SEGS .. pid*SEGS+SEGS-1 of this program: (start, n) of each, (SEGS,),
+    clamped to [0, P] with n >= 0 (bad ptr never reads OOB); segments >= S get n = 0.
+    start is int64 when IDX64 else int32; n likewise."""
+    segs = tl.program_id(0) * SEGS + tl.arange(0, SEGS)
+    sm = segs < S
+    start = tl.load(ptr_ptr + segs, mask=sm, other=0).to(tl.int64)
+    end = tl.load(ptr_ptr + segs + 1, mask=sm, other=0).to(tl.int64)
+    start = tl.minimum(tl.maximum(start, 0), P)
+    end = tl.minimum(tl.maximum(end, start), P)
+    n = end - start
+    if not IDX64:
+        start = start.to(tl.int32)
+        n = n.to(tl.int32)
+    return segs, sm, start, n
+
+
+@triton.jit
+def group_rows(perm_ptr, start, n, r0, E, BLOCK_R: tl.constexpr, HAS_PERM: tl.constexpr,
+               IDX64: tl.constexpr):
+    """Positions start[j] + r0 + r (r < BLOCK_R) of the group's segments, (SEGS, BLOCK_R):
+    (local index r0 + r, row of x, mask). Rows outside [0, E) are masked out."""
+    loc = r0 + tl.arange(0, BLOCK_R)
+    if IDX64:
+        loc = loc.to(tl.int64)
+    pm = loc[None, :] < n[:, None]
+    pos = start[:, None] + loc[None, :]
+    if HAS_PERM:
+        row = tl.load(perm_ptr + pos, mask=pm, other=0)
+        if IDX64:
+            row = row.to(tl.int64)
+        else:
+            row = row.to(tl.int32)
+        pm = pm & (row >= 0) & (row < E)
+        row = tl.where(pm, row, 0)
+    else:
+        row = pos
+    return loc, row, pm
+
+
+@triton.jit
+def argmax_combine(v1, i1, v2, i2):
+    """Total order for (value, index) pairs: NaN > +inf > ... > -inf; equal values (and NaN vs
+    NaN) go to the smaller index. Commutative and associative (indices are distinct)."""
+    n1 = v1 != v1
+    n2 = v2 != v2
+    lt = i1 < i2
+    take1 = (n1 & ((~n2) | lt)) | ((~n1) & (~n2) & ((v1 > v2) | ((v1 == v2) & lt)))
+    return tl.where(take1, v1, v2), tl.where(take1, i1, i2)
+
+
+@triton.jit
+def max_nan_combine(a, b):
+    """max that propagates NaN (as torch.amax)."""
+    return tl.maximum(a, b, propagate_nan=tl.PropagateNan.ALL)
+
+
+@triton.jit
+def zero_uncovered(out_ptr, ptr_ptr, perm_ptr, S, E, C: tl.constexpr, cols, cm,
+                   HAS_PERM: tl.constexpr, BLOCK_U: tl.constexpr, BLOCK_C: tl.constexpr):
+    """Zero the rows of positions outside [ptr[0], ptr[S]) (rows in no segment), shared out
+    across the programs of grid axis 0. With a valid ptr (ptr[0] == 0, ptr[S] == E) the loop
+    is empty: two cached scalar loads per program."""
+    first = tl.load(ptr_ptr).to(tl.int64)
+    last = tl.load(ptr_ptr + S).to(tl.int64)
+    first = tl.minimum(tl.maximum(first, 0), E)
+    last = tl.minimum(tl.maximum(last, first), E)
+    n_unc = first + (E - last)
+    step = tl.num_programs(0).to(tl.int64) * BLOCK_U
+    for q0 in range(tl.program_id(0).to(tl.int64) * BLOCK_U, n_unc, step):
+        q = q0 + tl.arange(0, BLOCK_U)
+        qm = q < n_unc
+        p = tl.where(q < first, q, last + (q - first))
+        if HAS_PERM:
+            row = tl.load(perm_ptr + p, mask=qm, other=-1).to(tl.int64)
+        else:
+            row = p
+        ok = qm & (row >= 0) & (row < E)
+        z = tl.zeros([BLOCK_U, BLOCK_C], out_ptr.dtype.element_ty)
+        tl.store(out_ptr + row[:, None] * C + cols[None, :], z, mask=ok[:, None] & cm[None, :])

@@ -1,10 +1,14 @@
 """linear_segment_max / linear_segment_max_backward (Triton).
 
-Forward: y = x @ weight.T + bias is never materialised. Grid (S, cdiv(Cmid, BLOCK_C)); a
-program walks its segment BLOCK_R rows at a time, builds the (BLOCK_R, BLOCK_C) tile of y in
-registers as bias[c] + sum_k x[e,k] * weight[c,k] (rank-1 updates in k order, accumulated in
-fp32, fp64 for fp64 inputs, no TF32), then merges it into the running argmax exactly like
-segment_max (first in segment order on ties, NaN largest).
+Forward (v2, issue 5): y = x @ weight.T + bias is never materialised. Grid
+(cdiv(S, SEGS), cdiv(Cmid, BLOCK_C)); a program owns SEGS consecutive segments and loads
+their rows as one (SEGS * BLOCK_R, Cin) tile per step (segment j: positions ptr[j] + r0 + r).
+The (SEGS * BLOCK_R, BLOCK_C) tile of y is built in registers as bias[c] + sum_k x[e,k] *
+weight[c,k], accumulated in fp32 (fp64 for fp64 inputs, no TF32): for fp32/fp16/bf16 through
+tl.dot with input_precision="ieee" (an FMA outer product, k in order, starting from the
+bias), for fp64 as rank-1 updates in k order. The tile is viewed as (SEGS, BLOCK_R, BLOCK_C)
+and reduced along the rows exactly like segment_max (``_utils.argmax_combine``: first in
+segment order on ties, NaN largest).
 
 Backward (no float atomics, fixed order):
 * grad_x: grid (S, cdiv(Cin, BLOCK_K)). Within segment s the rows hit are arg[s, :]. For each
@@ -27,42 +31,77 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_merge, block_c, block_rows, check_float,
-                                    check_segments, seg_bounds, seg_rows)
+from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_combine, block_c, cdiv,
+                                    check_float, check_segments, fits_int32, group_rows, pow2,
+                                    seg_group, seg_tile)
+
+CONFIG = {
+    "src": dict(budget=1024, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2,
+                max_c=64, block_k=32),
+    "perm": dict(budget=1024, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2,
+                 max_c=64, block_k=32),
+}
 
 
 @triton.jit
-def _lsm_fwd(x_ptr, w_ptr, b_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, E, CIN, CMID,
-             HAS_PERM: tl.constexpr, IS_F64: tl.constexpr,
-             BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
+def _lsm_fwd(x_ptr, w_ptr, b_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E,
+             CIN: tl.constexpr, CMID: tl.constexpr, HAS_PERM: tl.constexpr,
+             IS_F64: tl.constexpr, IDX64: tl.constexpr, SEGS: tl.constexpr,
+             BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
-    s = tl.program_id(0).to(tl.int64)
+    M: tl.constexpr = SEGS * BLOCK_R
+    segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
     cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
     cm = cols < CMID
-    start, end = seg_bounds(ptr_ptr, s, E)
     bias = tl.load(b_ptr + cols, mask=cm, other=0.0).to(ACC)
-    best = tl.full([BLOCK_C], float("-inf"), ACC)
-    bnan = tl.zeros([BLOCK_C], tl.int32)
-    bpos = tl.full([BLOCK_C], -1, tl.int64)
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        y = tl.zeros([BLOCK_R, BLOCK_C], ACC) + bias[None, :]
-        for k in range(0, CIN):
-            xk = tl.load(x_ptr + row * CIN + k, mask=pm, other=0.0).to(ACC)
-            wk = tl.load(w_ptr + cols * CIN + k, mask=cm, other=0.0).to(ACC)
-            y += xk[:, None] * wk[None, :]
-        valid = pm[:, None] & cm[None, :]
-        best, bnan, bpos = argmax_merge(y, valid, pos, best, bnan, bpos)
-    has = bpos >= 0
-    if HAS_PERM:
-        arg = tl.load(perm_ptr + bpos, mask=has & cm, other=-1).to(tl.int64)
+    if IDX64:
+        BIG: tl.constexpr = 0x7FFFFFFFFFFFFFFF
+        bi = tl.full([SEGS, BLOCK_C], BIG, tl.int64)
     else:
-        arg = bpos
-    arg = tl.where(has, arg, -1)
-    out = tl.where(has, tl.where(bnan > 0, float("nan"), best), 0.0)
-    tl.store(out_ptr + s * CMID + cols, out.to(out_ptr.dtype.element_ty), mask=cm)
-    tl.store(arg_ptr + s * CMID + cols, arg, mask=cm)
+        BIG: tl.constexpr = 0x7FFFFFFF
+        bi = tl.full([SEGS, BLOCK_C], BIG, tl.int32)
+    bv = tl.full([SEGS, BLOCK_C], float("-inf"), ACC)
+    maxn = tl.max(n, axis=0)
+    for r0 in range(0, maxn, BLOCK_R):
+        loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+        row2 = tl.reshape(row, [M])
+        pm2 = tl.reshape(pm, [M])
+        y = tl.zeros([M, BLOCK_C], ACC) + bias[None, :]
+        if IS_F64:
+            for k in range(0, CIN):
+                xk = tl.load(x_ptr + row2 * CIN + k, mask=pm2, other=0.0).to(ACC)
+                wk = tl.load(w_ptr + cols * CIN + k, mask=cm, other=0.0).to(ACC)
+                y += xk[:, None] * wk[None, :]
+        else:
+            for k0 in tl.static_range(0, CIN, BLOCK_K):
+                kk = k0 + tl.arange(0, BLOCK_K)
+                km = kk < CIN
+                xt = tl.load(x_ptr + row2[:, None] * CIN + kk[None, :],
+                             mask=pm2[:, None] & km[None, :], other=0.0).to(ACC)
+                wt = tl.load(w_ptr + cols[None, :] * CIN + kk[:, None],
+                             mask=km[:, None] & cm[None, :], other=0.0).to(ACC)
+                y = tl.dot(xt, wt, acc=y, input_precision="ieee")
+        y3 = tl.reshape(y, [SEGS, BLOCK_R, BLOCK_C])
+        m3 = pm[:, :, None] & cm[None, None, :]
+        v = tl.where(m3, y3, float("-inf"))
+        i3 = tl.where(m3, loc[None, :, None], BIG)
+        tv, ti = tl.reduce((v, i3), 1, argmax_combine)
+        bv, bi = argmax_combine(bv, bi, tv, ti)
+    found = (bi != BIG) & cm[None, :]
+    pos = start[:, None] + tl.where(found, bi, 0)
+    if HAS_PERM:
+        arg = tl.load(perm_ptr + pos, mask=found, other=-1).to(tl.int64)
+    else:
+        arg = pos.to(tl.int64)
+    arg = tl.where(found, arg, -1)
+    out = tl.where(found, bv, 0.0)
+    if IDX64:
+        off = segs.to(tl.int64)[:, None] * CMID + cols[None, :]
+    else:
+        off = segs[:, None] * CMID + cols[None, :]
+    om = sm[:, None] & cm[None, :]
+    tl.store(out_ptr + off, out.to(out_ptr.dtype.element_ty), mask=om)
+    tl.store(arg_ptr + off, arg, mask=om)
 
 
 @triton.jit
@@ -159,14 +198,21 @@ def _lsm_op(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
     weight = weight.contiguous()
     bias = bias.contiguous()
     ptr = ptr.contiguous()
-    perm_arg = perm.contiguous() if perm is not None else ptr
+    has_perm = perm is not None
+    perm_arg = perm.contiguous() if has_perm else ptr
     out = torch.empty((S, CMID), dtype=x.dtype, device=x.device)
     arg = torch.empty((S, CMID), dtype=torch.int64, device=x.device)
-    BC = block_c(CMID, cap=64)
-    BR = block_rows(BC, budget=1024, cap=32)
-    wrap_triton(_lsm_fwd)[(S, triton.cdiv(CMID, BC))](
-        x, weight, bias, ptr, perm_arg, out, arg, E, CIN, CMID,
-        HAS_PERM=perm is not None, IS_F64=x.dtype == torch.float64, BLOCK_R=BR, BLOCK_C=BC)
+    cfg = CONFIG["perm" if has_perm else "src"]
+    f64 = x.dtype == torch.float64
+    SEGS, BR, BC, nw = seg_tile(cfg, CMID, E, S, has_perm, min_c=16)
+    if SEGS * BR < 16:  # tl.dot needs M >= 16
+        SEGS = cdiv(16, BR)
+    BK = max(16, min(pow2(CIN), cfg.get("block_k", 32)))
+    idx64 = not (fits_int32(E, CIN) and fits_int32(S + 1, CMID))
+    wrap_triton(_lsm_fwd)[(cdiv(S, SEGS), cdiv(CMID, BC))](
+        x, weight, bias, ptr, perm_arg, out, arg, S, E, CIN=CIN, CMID=CMID,
+        HAS_PERM=has_perm, IS_F64=f64, IDX64=idx64, SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC,
+        BLOCK_K=BK, num_warps=nw)
     return out, arg
 
 
@@ -194,23 +240,23 @@ def _lsm_backward_op(grad_out: Tensor, arg: Tensor, x: Tensor,
     # grad_x
     BCF = block_c(CMID, cap=1 << 30)  # whole Cmid in one block (representative trick)
     BK = block_c(CIN, cap=max(1, min(64, 4096 // BCF)))
-    wrap_triton(_lsm_bwd_x)[(S, triton.cdiv(CIN, BK))](
+    wrap_triton(_lsm_bwd_x)[(S, cdiv(CIN, BK))](
         g, a, w, grad_x, E, CIN, CMID, IS_F64=f64, BLOCK_C=BCF, BLOCK_K=BK)
     # grad_weight / grad_bias: two-stage fixed-order reduction over segments
-    nch = torch.sym_max(1, torch.sym_min(triton.cdiv(S, 16), 256))
-    chunk = triton.cdiv(S, nch)
-    nch = triton.cdiv(S, chunk)
+    nch = torch.sym_max(1, torch.sym_min(cdiv(S, 16), 256))
+    chunk = cdiv(S, nch)
+    nch = cdiv(S, chunk)
     pw = torch.empty((nch, CMID, CIN), dtype=acc, device=x.device)
     pb = torch.empty((nch, CMID), dtype=acc, device=x.device)
     BC = block_c(CMID, cap=32)
     BK2 = block_c(CIN, cap=64)
-    wrap_triton(_lsm_bwd_w_partial)[(nch, triton.cdiv(CMID, BC), triton.cdiv(CIN, BK2))](
+    wrap_triton(_lsm_bwd_w_partial)[(nch, cdiv(CMID, BC), cdiv(CIN, BK2))](
         g, a, x, pw, pb, S, E, CIN, CMID, chunk, IS_F64=f64, BLOCK_C=BC, BLOCK_K=BK2)
     grad_w = torch.empty((CMID, CIN), dtype=weight.dtype, device=x.device)
     grad_b = torch.empty((CMID,), dtype=weight.dtype, device=x.device)
     BLK = 256
-    wrap_triton(_sum_chunks)[(triton.cdiv(CMID * CIN, BLK),)](pw, grad_w, nch, CMID * CIN, BLOCK=BLK)
-    wrap_triton(_sum_chunks)[(triton.cdiv(CMID, BLK),)](pb, grad_b, nch, CMID, BLOCK=BLK)
+    wrap_triton(_sum_chunks)[(cdiv(CMID * CIN, BLK),)](pw, grad_w, nch, CMID * CIN, BLOCK=BLK)
+    wrap_triton(_sum_chunks)[(cdiv(CMID, BLK),)](pb, grad_b, nch, CMID, BLOCK=BLK)
     return grad_x, grad_w, grad_b
 
 

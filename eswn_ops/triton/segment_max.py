@@ -1,9 +1,14 @@
 """segment_max / segment_max_backward (Triton).
 
-Forward: grid (S, cdiv(C, BLOCK_C)); one program per segment and channel block walks the
-segment's positions in order, BLOCK_R rows per step, and keeps the running (max, NaN flag,
-first position) per channel (see ``_utils.argmax_merge``). ``out`` is re-read from x at the
-winning row so it is bit-identical to x[arg] (no -0.0 / +0.0 ambiguity).
+Forward (v2, issue 5): grid (cdiv(S, SEGS), cdiv(C, BLOCK_C)); one program owns SEGS
+consecutive segments and loads them as one (SEGS, BLOCK_R, BLOCK_C) tile per step (segment j
+reads positions ptr[j] + r0 + r, r < BLOCK_R, masked past its end), so a program has SEGS
+segments' rows in flight at once instead of one segment's. The tile is reduced along the rows
+with one tuple reduction over (value, position) under a total order (``_utils.argmax_combine``:
+NaN largest, ties to the smaller position, i.e. the first in segment order), then merged into
+the running (value, position) of each segment and channel. ``out`` is the carried value of x
+itself (bit-identical to x[arg]). Tile shape and num_warps come from ``CONFIG`` (see
+``_utils.seg_tile``); offsets are int32 when E*C and S*C fit, else int64.
 
 Backward: grad_x = zeros(num_rows, C); grid (cdiv(S, BLOCK_S), cdiv(C, BLOCK_C)); every
 (s, c) with 0 <= arg[s, c] < num_rows stores grad_out[s, c] into grad_x[arg[s, c], c]. No
@@ -22,35 +27,55 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import (any_zero, argmax_merge, block_c, block_rows, check_float,
-                                    check_segments, seg_bounds, seg_rows)
+from eswn_ops.triton._utils import (any_zero, argmax_combine, block_c, block_rows, cdiv,
+                                    check_float, check_segments, fits_int32, group_rows,
+                                    seg_group, seg_tile)
+
+# Tile settings per grouping (benchmarks/tune_triton_ops.py sweeps them on the GPU).
+CONFIG = {
+    "src": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
+    "perm": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
+}
 
 
 @triton.jit
-def _segment_max_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, E, C,
-                     HAS_PERM: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
-    s = tl.program_id(0).to(tl.int64)
+def _segment_max_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E,
+                     C: tl.constexpr, HAS_PERM: tl.constexpr, IDX64: tl.constexpr,
+                     SEGS: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
+    segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
     cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
     cm = cols < C
-    start, end = seg_bounds(ptr_ptr, s, E)
-    best = tl.full([BLOCK_C], float("-inf"), x_ptr.dtype.element_ty)
-    bnan = tl.zeros([BLOCK_C], tl.int32)
-    bpos = tl.full([BLOCK_C], -1, tl.int64)
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        valid = pm[:, None] & cm[None, :]
-        v = tl.load(x_ptr + row[:, None] * C + cols[None, :], mask=valid, other=0.0)
-        best, bnan, bpos = argmax_merge(v, valid, pos, best, bnan, bpos)
-    has = bpos >= 0
-    if HAS_PERM:
-        arg = tl.load(perm_ptr + bpos, mask=has & cm, other=-1).to(tl.int64)
+    if IDX64:
+        BIG: tl.constexpr = 0x7FFFFFFFFFFFFFFF
+        bi = tl.full([SEGS, BLOCK_C], BIG, tl.int64)
     else:
-        arg = bpos
-    arg = tl.where(has, arg, -1)
-    out = tl.load(x_ptr + arg * C + cols, mask=has & cm & (arg >= 0) & (arg < E), other=0.0)
-    tl.store(out_ptr + s * C + cols, out, mask=cm)
-    tl.store(arg_ptr + s * C + cols, arg, mask=cm)
+        BIG: tl.constexpr = 0x7FFFFFFF
+        bi = tl.full([SEGS, BLOCK_C], BIG, tl.int32)
+    bv = tl.full([SEGS, BLOCK_C], float("-inf"), x_ptr.dtype.element_ty)
+    maxn = tl.max(n, axis=0)
+    for r0 in range(0, maxn, BLOCK_R):
+        loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+        m3 = pm[:, :, None] & cm[None, None, :]
+        v = tl.load(x_ptr + row[:, :, None] * C + cols[None, None, :], mask=m3,
+                    other=float("-inf"))
+        i3 = tl.where(m3, loc[None, :, None], BIG)
+        tv, ti = tl.reduce((v, i3), 1, argmax_combine)
+        bv, bi = argmax_combine(bv, bi, tv, ti)
+    found = (bi != BIG) & cm[None, :]
+    pos = start[:, None] + tl.where(found, bi, 0)
+    if HAS_PERM:
+        arg = tl.load(perm_ptr + pos, mask=found, other=-1).to(tl.int64)
+    else:
+        arg = pos.to(tl.int64)
+    arg = tl.where(found, arg, -1)
+    out = tl.where(found, bv, 0.0)
+    if IDX64:
+        off = segs.to(tl.int64)[:, None] * C + cols[None, :]
+    else:
+        off = segs[:, None] * C + cols[None, :]
+    om = sm[:, None] & cm[None, :]
+    tl.store(out_ptr + off, out.to(out_ptr.dtype.element_ty), mask=om)
+    tl.store(arg_ptr + off, arg, mask=om)
 
 
 @triton.jit
@@ -77,14 +102,15 @@ def _segment_max_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tu
                 torch.full((S, C), -1, dtype=torch.int64, device=x.device))
     x = x.contiguous()
     ptr = ptr.contiguous()
-    perm_arg = perm.contiguous() if perm is not None else ptr
+    has_perm = perm is not None
+    perm_arg = perm.contiguous() if has_perm else ptr
     out = torch.empty((S, C), dtype=x.dtype, device=x.device)
     arg = torch.empty((S, C), dtype=torch.int64, device=x.device)
-    BC = block_c(C)
-    BR = block_rows(BC)
-    wrap_triton(_segment_max_fwd)[(S, triton.cdiv(C, BC))](
-        x, ptr, perm_arg, out, arg, E, C,
-        HAS_PERM=perm is not None, BLOCK_R=BR, BLOCK_C=BC)
+    SEGS, BR, BC, nw = seg_tile(CONFIG["perm" if has_perm else "src"], C, E, S, has_perm)
+    idx64 = not (fits_int32(E, C) and fits_int32(S + 1, C))
+    wrap_triton(_segment_max_fwd)[(cdiv(S, SEGS), cdiv(C, BC))](
+        x, ptr, perm_arg, out, arg, S, E, C=C, HAS_PERM=has_perm, IDX64=idx64,
+        SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC, num_warps=nw)
     return out, arg
 
 
@@ -104,7 +130,7 @@ def _segment_max_backward_op(grad_out: Tensor, arg: Tensor, num_rows: int) -> Te
     a = arg.contiguous()
     BC = block_c(C)
     BS = block_rows(BC, budget=4096, cap=128)
-    wrap_triton(_segment_max_bwd)[(triton.cdiv(S, BS), triton.cdiv(C, BC))](
+    wrap_triton(_segment_max_bwd)[(cdiv(S, BS), cdiv(C, BC))](
         g, a, grad_x, S, C, num_rows, BLOCK_S=BS, BLOCK_C=BC)
     return grad_x
 

@@ -1,10 +1,14 @@
 """segment_mean_gather (Triton); the op is its own adjoint.
 
-Grid (S, cdiv(C, BLOCK_C)). Pass 1 sums the segment's rows tile by tile (BLOCK_R rows) into a
-(BLOCK_R, BLOCK_C) accumulator (fp32, fp64 for fp64), reduced once at the end: a fixed order,
-so results are identical run to run. mean = sum / max(count, 1) with count = ptr[s+1]-ptr[s].
-Pass 2 writes the mean to every row of the segment. The output starts as zeros, so rows in
-no segment are 0.
+v2 (issue 5): grid (cdiv(S, SEGS), cdiv(C, BLOCK_C)); one program owns SEGS consecutive
+segments, loaded as (SEGS, BLOCK_R, BLOCK_C) tiles (segment j: positions ptr[j] + r0 + r).
+When every segment of the group fits one tile (the common case) the program reads its rows
+once, sums them along the rows (fp32, fp64 for fp64; a fixed reduction tree, so results are
+identical run to run), and stores the mean to the same rows: one read of x and perm, one
+write of out. Longer groups sum chunk by chunk, then store in a second loop (re-reading perm,
+not x). mean = sum / max(count, 1) with count = ptr[s+1]-ptr[s]. The output is allocated
+uninitialised; rows in no segment (positions outside [ptr[0], ptr[S]), none for a valid ptr)
+are zeroed by the same kernel (``_utils.zero_uncovered``).
 """
 from __future__ import annotations
 
@@ -16,32 +20,50 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import any_zero, block_c, block_rows, check_float, check_segments, seg_bounds, seg_rows
+from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
+                                    group_rows, seg_group, seg_tile, zero_uncovered)
+
+CONFIG = {
+    "src": dict(budget=4096, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=4),
+    "perm": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
+}
 
 
 @triton.jit
-def _mean_gather_kernel(x_ptr, ptr_ptr, perm_ptr, out_ptr, E, C,
-                        HAS_PERM: tl.constexpr, IS_F64: tl.constexpr,
-                        BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
+def _mean_gather_kernel(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
+                        C: tl.constexpr, HAS_PERM: tl.constexpr, IS_F64: tl.constexpr,
+                        IDX64: tl.constexpr, SEGS: tl.constexpr, BLOCK_R: tl.constexpr,
+                        BLOCK_C: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
-    s = tl.program_id(0).to(tl.int64)
+    segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
     cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
     cm = cols < C
-    start, end = seg_bounds(ptr_ptr, s, E)
-    acc = tl.zeros([BLOCK_R, BLOCK_C], ACC)
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        m = pm[:, None] & cm[None, :]
-        acc += tl.load(x_ptr + row[:, None] * C + cols[None, :], mask=m, other=0.0).to(ACC)
-    cnt = tl.maximum(end - start, 1).to(ACC)
-    mean = tl.sum(acc, axis=0) / cnt
-    val = (tl.zeros([BLOCK_R, BLOCK_C], ACC) + mean[None, :]).to(out_ptr.dtype.element_ty)
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        m = pm[:, None] & cm[None, :]
-        tl.store(out_ptr + row[:, None] * C + cols[None, :], val, mask=m)
+    zero_uncovered(out_ptr, ptr_ptr, perm_ptr, S, E, C, cols, cm, HAS_PERM, 64, BLOCK_C)
+    cnt = tl.maximum(n, 1).to(ACC)
+    maxn = tl.max(n, axis=0)
+    if maxn <= BLOCK_R:
+        loc, row, pm = group_rows(perm_ptr, start, n, 0, E, BLOCK_R, HAS_PERM, IDX64)
+        m3 = pm[:, :, None] & cm[None, None, :]
+        off = row[:, :, None] * C + cols[None, None, :]
+        v = tl.load(x_ptr + off, mask=m3, other=0.0).to(ACC)
+        mean = tl.sum(v, axis=1) / cnt[:, None]
+        val = tl.zeros([SEGS, BLOCK_R, BLOCK_C], ACC) + mean[:, None, :]
+        tl.store(out_ptr + off, val.to(out_ptr.dtype.element_ty), mask=m3)
+    else:
+        acc = tl.zeros([SEGS, BLOCK_C], ACC)
+        for r0 in range(0, maxn, BLOCK_R):
+            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+            m3 = pm[:, :, None] & cm[None, None, :]
+            v = tl.load(x_ptr + row[:, :, None] * C + cols[None, None, :], mask=m3,
+                        other=0.0).to(ACC)
+            acc += tl.sum(v, axis=1)
+        mean = acc / cnt[:, None]
+        val = (tl.zeros([SEGS, BLOCK_R, BLOCK_C], ACC)
+               + mean[:, None, :]).to(out_ptr.dtype.element_ty)
+        for r0 in range(0, maxn, BLOCK_R):
+            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+            m3 = pm[:, :, None] & cm[None, None, :]
+            tl.store(out_ptr + row[:, :, None] * C + cols[None, None, :], val, mask=m3)
 
 
 @triton_op("eswn_ops::triton_segment_mean_gather", mutates_args=())
@@ -50,17 +72,18 @@ def _mean_gather_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Te
     check_segments(x, ptr, perm)
     E, C = x.shape
     S = ptr.shape[0] - 1
-    out = torch.zeros_like(x, memory_format=torch.contiguous_format)
-    if any_zero(S, C):
-        return out
+    if any_zero(S, C, E):
+        return torch.zeros_like(x, memory_format=torch.contiguous_format)
+    out = torch.empty_like(x, memory_format=torch.contiguous_format)
     x = x.contiguous()
     ptr = ptr.contiguous()
-    perm_arg = perm.contiguous() if perm is not None else ptr
-    BC = block_c(C)
-    BR = block_rows(BC)
-    wrap_triton(_mean_gather_kernel)[(S, triton.cdiv(C, BC))](
-        x, ptr, perm_arg, out, E, C, HAS_PERM=perm is not None,
-        IS_F64=x.dtype == torch.float64, BLOCK_R=BR, BLOCK_C=BC)
+    has_perm = perm is not None
+    perm_arg = perm.contiguous() if has_perm else ptr
+    SEGS, BR, BC, nw = seg_tile(CONFIG["perm" if has_perm else "src"], C, E, S, has_perm)
+    wrap_triton(_mean_gather_kernel)[(cdiv(S, SEGS), cdiv(C, BC))](
+        x, ptr, perm_arg, out, S, E, C=C, HAS_PERM=has_perm,
+        IS_F64=x.dtype == torch.float64, IDX64=not fits_int32(E, C),
+        SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC, num_warps=nw)
     return out
 
 

@@ -1,13 +1,20 @@
 """segment_softmax / segment_softmax_backward (Triton).
 
-Forward, grid (S, cdiv(C, BLOCK_C)), three passes over the segment's rows (BLOCK_R per step):
-1. mx = max of the segment per channel; if it is not finite or the segment holds a NaN,
-   mx = 0 (as the reference: the shift then does not matter, NaN/inf propagate);
-2. den = sum exp(x - mx) (tile accumulator, reduced once: fixed order);
-3. out = exp(x - mx) / den, or (log) x - mx - log(den).
-Backward, same grid, two passes: dot = sum_seg(grad_out * out) (softmax) or sum_seg(grad_out)
-(log), then grad_x = out * (grad_out - dot), or grad_out - exp(out) * dot.
-Accumulation in fp32 (fp64 for fp64). Outputs start as zeros: rows in no segment get 0.
+v2 (issue 5): grid (cdiv(S, SEGS), cdiv(C, BLOCK_C)); one program owns SEGS consecutive
+segments, loaded as (SEGS, BLOCK_R, BLOCK_C) tiles (segment j: positions ptr[j] + r0 + r).
+
+Forward. When every segment of the group fits one tile (the common case) it is one pass in
+registers: load, mx = NaN-propagating max along the rows (mx = 0 when it is not finite, as
+the reference: the shift then does not matter, NaN/inf propagate), den = sum exp(x - mx),
+store exp(x - mx) / den, or (log) x - mx - log(den): one read of x, one write of out.
+Longer groups take two passes: an online max/sum (den rescaled by exp(old shift - new shift),
+the shift being the running max where finite, else 0) and the store pass.
+Backward, same tiling: dot = sum_seg(grad_out * out) (softmax) or sum_seg(grad_out) (log),
+then grad_x = out * (grad_out - dot), or grad_out - exp(out) * dot; one pass when the group
+fits one tile, else two.
+Accumulation in fp32 (fp64 for fp64); fixed reduction trees (identical run to run). Outputs
+are allocated uninitialised; rows in no segment (none for a valid ptr) are zeroed by the same
+kernel (``_utils.zero_uncovered``).
 """
 from __future__ import annotations
 
@@ -19,96 +26,136 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from eswn_ops.triton._utils import any_zero, block_c, block_rows, check_float, check_segments, seg_bounds, seg_rows
+from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
+                                    group_rows, max_nan_combine, seg_group, seg_tile,
+                                    zero_uncovered)
+
+CONFIG = {
+    "src": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
+    "perm": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
+    "bwd_src": dict(budget=4096, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=4),
+    "bwd_perm": dict(budget=4096, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=4),
+}
 
 
 @triton.jit
-def _softmax_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, E, C,
-                 HAS_PERM: tl.constexpr, LOG: tl.constexpr, IS_F64: tl.constexpr,
-                 BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
-    ACC = tl.float64 if IS_F64 else tl.float32
-    s = tl.program_id(0).to(tl.int64)
-    cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
-    cm = cols < C
-    start, end = seg_bounds(ptr_ptr, s, E)
-    mx = tl.full([BLOCK_C], float("-inf"), ACC)
-    nan = tl.zeros([BLOCK_C], tl.int32)
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        m = pm[:, None] & cm[None, :]
-        v = tl.load(x_ptr + row[:, None] * C + cols[None, :], mask=m, other=0.0).to(ACC)
-        isn = m & (v != v)
-        nan = tl.maximum(nan, tl.max(isn.to(tl.int32), axis=0))
-        mx = tl.maximum(mx, tl.max(tl.where(m & (v == v), v, float("-inf")), axis=0))
-    finite = (mx == mx) & (mx != float("inf")) & (mx != float("-inf")) & (nan == 0)
-    mx = tl.where(finite, mx, 0.0)
-    den2 = tl.zeros([BLOCK_R, BLOCK_C], ACC)
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        m = pm[:, None] & cm[None, :]
-        v = tl.load(x_ptr + row[:, None] * C + cols[None, :], mask=m, other=0.0).to(ACC)
-        den2 += tl.where(m, tl.exp(v - mx[None, :]), 0.0)
-    den = tl.sum(den2, axis=0)
-    logden = tl.log(tl.where(cm, den, 1.0))
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        m = pm[:, None] & cm[None, :]
-        off = row[:, None] * C + cols[None, :]
-        v = tl.load(x_ptr + off, mask=m, other=0.0).to(ACC)
-        sh = v - mx[None, :]
-        if LOG:
-            y = sh - logden[None, :]
-        else:
-            y = tl.exp(sh) / den[None, :]
-        tl.store(out_ptr + off, y.to(out_ptr.dtype.element_ty), mask=m)
+def _finite_shift(mx):
+    fin = (mx == mx) & (mx != float("inf")) & (mx != float("-inf"))
+    return tl.where(fin, mx, 0.0)
 
 
 @triton.jit
-def _softmax_bwd(g_ptr, o_ptr, ptr_ptr, perm_ptr, gx_ptr, E, C,
-                 HAS_PERM: tl.constexpr, LOG: tl.constexpr, IS_F64: tl.constexpr,
+def _softmax_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
+                 C: tl.constexpr, HAS_PERM: tl.constexpr, LOG: tl.constexpr,
+                 IS_F64: tl.constexpr, IDX64: tl.constexpr, SEGS: tl.constexpr,
                  BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
-    s = tl.program_id(0).to(tl.int64)
+    segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
     cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
     cm = cols < C
-    start, end = seg_bounds(ptr_ptr, s, E)
-    acc = tl.zeros([BLOCK_R, BLOCK_C], ACC)
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        m = pm[:, None] & cm[None, :]
-        off = row[:, None] * C + cols[None, :]
-        g = tl.load(g_ptr + off, mask=m, other=0.0).to(ACC)
+    zero_uncovered(out_ptr, ptr_ptr, perm_ptr, S, E, C, cols, cm, HAS_PERM, 64, BLOCK_C)
+    maxn = tl.max(n, axis=0)
+    if maxn <= BLOCK_R:
+        loc, row, pm = group_rows(perm_ptr, start, n, 0, E, BLOCK_R, HAS_PERM, IDX64)
+        m3 = pm[:, :, None] & cm[None, None, :]
+        off = row[:, :, None] * C + cols[None, None, :]
+        v = tl.load(x_ptr + off, mask=m3, other=float("-inf")).to(ACC)
+        mx = _finite_shift(tl.reduce(v, 1, max_nan_combine))
+        sh = v - mx[:, None, :]
+        ex = tl.exp(sh)
+        den = tl.sum(tl.where(m3, ex, 0.0), axis=1)
         if LOG:
-            acc += g
+            y = sh - tl.log(den)[:, None, :]
         else:
-            acc += g * tl.load(o_ptr + off, mask=m, other=0.0).to(ACC)
-    dot = tl.sum(acc, axis=0)
-    for p in range(start, end, BLOCK_R):
-        pos = p + tl.arange(0, BLOCK_R)
-        row, pm = seg_rows(perm_ptr, pos, end, E, HAS_PERM)
-        m = pm[:, None] & cm[None, :]
-        off = row[:, None] * C + cols[None, :]
-        g = tl.load(g_ptr + off, mask=m, other=0.0).to(ACC)
-        o = tl.load(o_ptr + off, mask=m, other=0.0).to(ACC)
-        if LOG:
-            gx = g - tl.exp(o) * dot[None, :]
-        else:
-            gx = o * (g - dot[None, :])
-        tl.store(gx_ptr + off, gx.to(gx_ptr.dtype.element_ty), mask=m)
+            y = ex / den[:, None, :]
+        tl.store(out_ptr + off, y.to(out_ptr.dtype.element_ty), mask=m3)
+    else:
+        mx = tl.full([SEGS, BLOCK_C], float("-inf"), ACC)
+        den = tl.zeros([SEGS, BLOCK_C], ACC)
+        for r0 in range(0, maxn, BLOCK_R):
+            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+            m3 = pm[:, :, None] & cm[None, None, :]
+            v = tl.load(x_ptr + row[:, :, None] * C + cols[None, None, :], mask=m3,
+                        other=float("-inf")).to(ACC)
+            nmx = max_nan_combine(mx, tl.reduce(v, 1, max_nan_combine))
+            s_old = _finite_shift(mx)
+            s_new = _finite_shift(nmx)
+            part = tl.sum(tl.where(m3, tl.exp(v - s_new[:, None, :]), 0.0), axis=1)
+            den = tl.where(den == 0, 0.0, den * tl.exp(s_old - s_new)) + part
+            mx = nmx
+        shift = _finite_shift(mx)
+        logden = tl.log(den)
+        for r0 in range(0, maxn, BLOCK_R):
+            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+            m3 = pm[:, :, None] & cm[None, None, :]
+            off = row[:, :, None] * C + cols[None, None, :]
+            v = tl.load(x_ptr + off, mask=m3, other=0.0).to(ACC)
+            sh = v - shift[:, None, :]
+            if LOG:
+                y = sh - logden[:, None, :]
+            else:
+                y = tl.exp(sh) / den[:, None, :]
+            tl.store(out_ptr + off, y.to(out_ptr.dtype.element_ty), mask=m3)
 
 
-def _launch(kernel, tensors, ptr, perm, out, E, C, log, dtype):
+@triton.jit
+def _softmax_bwd(g_ptr, o_ptr, ptr_ptr, perm_ptr, gx_ptr, S, E,
+                 C: tl.constexpr, HAS_PERM: tl.constexpr, LOG: tl.constexpr,
+                 IS_F64: tl.constexpr, IDX64: tl.constexpr, SEGS: tl.constexpr,
+                 BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
+    ACC = tl.float64 if IS_F64 else tl.float32
+    segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
+    cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
+    cm = cols < C
+    zero_uncovered(gx_ptr, ptr_ptr, perm_ptr, S, E, C, cols, cm, HAS_PERM, 64, BLOCK_C)
+    maxn = tl.max(n, axis=0)
+    if maxn <= BLOCK_R:
+        loc, row, pm = group_rows(perm_ptr, start, n, 0, E, BLOCK_R, HAS_PERM, IDX64)
+        m3 = pm[:, :, None] & cm[None, None, :]
+        off = row[:, :, None] * C + cols[None, None, :]
+        g = tl.load(g_ptr + off, mask=m3, other=0.0).to(ACC)
+        o = tl.load(o_ptr + off, mask=m3, other=0.0).to(ACC)
+        if LOG:
+            dot = tl.sum(g, axis=1)
+            gx = g - tl.exp(o) * dot[:, None, :]
+        else:
+            dot = tl.sum(g * o, axis=1)
+            gx = o * (g - dot[:, None, :])
+        tl.store(gx_ptr + off, gx.to(gx_ptr.dtype.element_ty), mask=m3)
+    else:
+        dot = tl.zeros([SEGS, BLOCK_C], ACC)
+        for r0 in range(0, maxn, BLOCK_R):
+            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+            m3 = pm[:, :, None] & cm[None, None, :]
+            off = row[:, :, None] * C + cols[None, None, :]
+            g = tl.load(g_ptr + off, mask=m3, other=0.0).to(ACC)
+            if LOG:
+                dot += tl.sum(g, axis=1)
+            else:
+                dot += tl.sum(g * tl.load(o_ptr + off, mask=m3, other=0.0).to(ACC), axis=1)
+        for r0 in range(0, maxn, BLOCK_R):
+            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+            m3 = pm[:, :, None] & cm[None, None, :]
+            off = row[:, :, None] * C + cols[None, None, :]
+            g = tl.load(g_ptr + off, mask=m3, other=0.0).to(ACC)
+            o = tl.load(o_ptr + off, mask=m3, other=0.0).to(ACC)
+            if LOG:
+                gx = g - tl.exp(o) * dot[:, None, :]
+            else:
+                gx = o * (g - dot[:, None, :])
+            tl.store(gx_ptr + off, gx.to(gx_ptr.dtype.element_ty), mask=m3)
+
+
+def _launch(kernel, key, tensors, ptr, perm, out, E, C, log, dtype):
     S = ptr.shape[0] - 1
-    BC = block_c(C)
-    BR = block_rows(BC)
-    perm_arg = perm.contiguous() if perm is not None else ptr
-    wrap_triton(kernel)[(S, triton.cdiv(C, BC))](
-        *tensors, ptr.contiguous(), perm_arg, out, E, C, HAS_PERM=perm is not None, LOG=log,
-        IS_F64=dtype == torch.float64, BLOCK_R=BR, BLOCK_C=BC)
+    has_perm = perm is not None
+    SEGS, BR, BC, nw = seg_tile(CONFIG[key + ("perm" if has_perm else "src")], C, E, S, has_perm)
+    ptr = ptr.contiguous()
+    perm_arg = perm.contiguous() if has_perm else ptr
+    wrap_triton(kernel)[(cdiv(S, SEGS), cdiv(C, BC))](
+        *tensors, ptr, perm_arg, out, S, E, C=C, HAS_PERM=has_perm, LOG=log,
+        IS_F64=dtype == torch.float64, IDX64=not fits_int32(E, C), SEGS=SEGS, BLOCK_R=BR,
+        BLOCK_C=BC, num_warps=nw)
 
 
 @triton_op("eswn_ops::triton_segment_softmax", mutates_args=())
@@ -117,10 +164,10 @@ def _softmax_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None, log: bool
     check_segments(x, ptr, perm)
     E, C = x.shape
     S = ptr.shape[0] - 1
-    out = torch.zeros_like(x, memory_format=torch.contiguous_format)
-    if any_zero(S, C):
-        return out
-    _launch(_softmax_fwd, (x.contiguous(),), ptr, perm, out, E, C, log, x.dtype)
+    if any_zero(S, C, E):
+        return torch.zeros_like(x, memory_format=torch.contiguous_format)
+    out = torch.empty_like(x, memory_format=torch.contiguous_format)
+    _launch(_softmax_fwd, "", (x.contiguous(),), ptr, perm, out, E, C, log, x.dtype)
     return out
 
 
@@ -134,11 +181,11 @@ def _softmax_backward_op(grad_out: Tensor, out: Tensor, ptr: Tensor,
                          perm: Optional[Tensor] = None, log: bool = False) -> Tensor:
     E, C = out.shape
     S = ptr.shape[0] - 1
-    grad_x = torch.zeros_like(out, memory_format=torch.contiguous_format)
-    if any_zero(S, C):
-        return grad_x
-    _launch(_softmax_bwd, (grad_out.contiguous(), out.contiguous()), ptr, perm, grad_x, E, C,
-            log, out.dtype)
+    if any_zero(S, C, E):
+        return torch.zeros_like(out, memory_format=torch.contiguous_format)
+    grad_x = torch.empty_like(out, memory_format=torch.contiguous_format)
+    _launch(_softmax_bwd, "bwd_", (grad_out.contiguous(), out.contiguous()), ptr, perm, grad_x,
+            E, C, log, out.dtype)
     return grad_x
 
 

@@ -331,6 +331,16 @@ def _empty_result(state, params, first):
     return z, z.clone()
 
 
+@torch.compiler.disable
+def _run_fused(cfg, bn_a, bn_b, *tensors):
+    """The fused layer runs eagerly under torch.compile (a graph break per layer). Traced,
+    its raw Triton launches would become user-kernel nodes in the graph: inductor's
+    decomposition of those nodes fails in the backward graph with dynamic shapes (measured on
+    the H100, torch 2.11), and the interpreter used on CPU cannot be traced at all. Each call
+    is already one fused unit, so compiling around it loses nothing."""
+    return _WeaveFn.apply(cfg, bn_a, bn_b, *tensors)
+
+
 def weave_layer(state: Sequence[Tensor], idx: Sequence[Tensor], params: Sequence[Tensor],
                 bn_a: torch.nn.BatchNorm1d, bn_b: torch.nn.BatchNorm1d, first: bool,
                 cross: str, update_stats: bool = True) -> Tuple[Tensor, Tensor]:
@@ -365,4 +375,4 @@ def weave_layer(state: Sequence[Tensor], idx: Sequence[Tensor], params: Sequence
     cfg.mode = MODE_FIRST if first else (MODE_MEAN if cross == "mean" else MODE_TRANSPOSE)
     cfg.n_state = len(state)
     cfg.flags = flags
-    return _WeaveFn.apply(cfg, bn_a, bn_b, *state, *idx, *params)
+    return _run_fused(cfg, bn_a, bn_b, *state, *idx, *params)
