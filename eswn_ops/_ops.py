@@ -28,9 +28,11 @@ __all__ = [
 
 
 def _triton_op(name: str):
-    import eswn_ops.triton  # noqa: F401  registers torch.ops.eswn_ops.triton_*
+    # the package functions: torch.ops.eswn_ops.triton_* under torch.compile, the op bodies
+    # directly in plain eager mode (eswn_ops/triton/_eager.py)
+    import eswn_ops.triton as T
 
-    return getattr(torch.ops.eswn_ops, f"triton_{name}")
+    return getattr(T, name)
 
 
 def _op(name: str, backend: str):

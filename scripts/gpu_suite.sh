@@ -4,7 +4,8 @@
 #   whose backend matrix now includes cuda-compiled and cuda-triton; the standalone CUDA
 #   self-check; the fused-layer and Triton tests), the op self-check under compute-sanitizer
 #   memcheck, then the GPU benchmarks. Logs and JSON go to $OUT (at most 8 files).
-# Usage: bash scripts/gpu_suite.sh [build|test|memcheck|large|bench|tune|all]...  (default: all)
+# Usage: bash scripts/gpu_suite.sh [build|test|memcheck|large|bench|tune|quality|all]...
+#   (default: all = every step but quality)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-benchmarks/out/gpu}
@@ -13,7 +14,7 @@ LOG="$OUT/suite.log"
 export PYTHONUNBUFFERED=1 ESWN_OPS_QUIET=1
 export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 steps=("$@"); [ ${#steps[@]} -eq 0 ] && steps=(all)
-has() { for s in "${steps[@]}"; do [ "$s" = "$1" ] || [ "$s" = all ] && return 0; done; return 1; }
+has() { for s in "${steps[@]}"; do { [ "$s" = "$1" ] || { [ "$s" = all ] && [ "$1" != quality ]; }; } && return 0; done; return 1; }
 say() { echo "=== $* ($(date +%T))" | tee -a "$LOG"; }
 status=0
 
@@ -33,13 +34,17 @@ if has test; then
   timeout 300 python tests/cuda_selfcheck.py > "$OUT/selfcheck.log" 2>&1; rc=$?
   grep -E "FAIL|Error|error" "$OUT/selfcheck.log" | head -30 | tee -a "$LOG"; tail -3 "$OUT/selfcheck.log" | tee -a "$LOG"
   [ $rc -eq 0 ] || status=1
-  say "pytest (CPU + CUDA + Triton)"
-  # the CUDA-relevant files (CPU-only studies such as DDP over gloo and the quality study run in CI)
+  say "pytest (the CUDA tests: cuda-compiled / cuda-triton backends, Triton on the card, fused layer, fuzzer, compile)"
+  # CPU-only tests (DDP over gloo, the quality study, the CPU backend matrix) run in CI; -v names
+  # every result as it lands, so a run cut by its time limit still says what failed
   GPU_TESTS="tests/test_ops.py tests/test_validation.py tests/test_triton.py tests/test_weave_fused.py
     tests/test_determinism.py tests/test_fuzz.py tests/test_inputs_unmodified.py tests/test_compile.py
     tests/test_nn.py tests/test_edge_set.py"
-  timeout ${PYTEST_TIMEOUT:-420} python -m pytest -q -p no:cacheprovider -rfE ${PYTEST_ARGS:--n 8 $GPU_TESTS} > "$OUT/pytest.log" 2>&1; rc=$?
-  grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest.log" | tail -40 | tee -a "$LOG"
+  if [ -n "${PYTEST_ARGS:-}" ]; then read -r -a args <<< "$PYTEST_ARGS"
+  else args=(-n 12 -k "cuda or test_triton or test_weave_fused" $GPU_TESTS); fi
+  timeout ${PYTEST_TIMEOUT:-420} python -m pytest -v -p no:cacheprovider --tb=short -rfE \
+    "${args[@]}" > "$OUT/pytest.log" 2>&1; rc=$?
+  grep -E "^(FAILED|ERROR)| FAILED | ERROR |passed|failed" "$OUT/pytest.log" | tail -40 | tee -a "$LOG"
   [ $rc -eq 0 ] || status=1
 fi
 
@@ -54,15 +59,17 @@ fi
 
 if has large; then
   say "large inputs (E x C > 2^31)"
-  timeout 300 python benchmarks/gpu_large.py 2>&1 | tail -25 | tee -a "$LOG"; rc=${PIPESTATUS[0]}
-  [ $rc -eq 0 ] || status=1
+  for be in compiled triton; do
+    timeout 150 python benchmarks/gpu_large.py --backend $be 2>&1 | tail -16 | tee -a "$LOG"; rc=${PIPESTATUS[0]}
+    [ $rc -eq 0 ] || status=1
+  done
 fi
 
 if has bench; then
   say "bench: ops"
   timeout 240 python benchmarks/ops_gpu.py --out "$OUT" 2>&1 | grep -v '^{' | tee -a "$LOG"
   say "bench: training step"
-  timeout 300 python benchmarks/train_step.py --out "$OUT" 2>&1 | grep -v '^{' | tee -a "$LOG"
+  timeout 300 python benchmarks/train_step.py --profile --out "$OUT" 2>&1 | grep -v "^{" | tee -a "$LOG"
   say "bench: radius"
   timeout 240 python benchmarks/radius_gpu.py --out "$OUT" 2>&1 | grep -v '^{' | tee -a "$LOG"
   say "bench: memory (Table 3)"
@@ -70,8 +77,17 @@ if has bench; then
     --out "$OUT" 2>&1 | tail -20 | tee -a "$LOG"
 fi
 if has tune; then
+  say "tune: Triton segment-op tiles"
+  timeout 200 python benchmarks/tune_triton_ops.py 2>&1 | tail -40 | tee -a "$LOG"
   say "tune: fused layer launch configuration"
   timeout 240 python benchmarks/tune_fused.py 2>&1 | tee -a "$LOG"
+fi
+if has quality; then  # not part of "all": a call of its own (about 10 minutes)
+  say "quality study, gpu config"
+  timeout ${QUALITY_TIMEOUT:-560} python -m benchmarks.quality --config gpu --out "$OUT/quality" \
+    > "$OUT/quality.log" 2>&1; rc=$?
+  tail -c 4000 "$OUT/quality.log" | tr '\r' '\n' | tail -30 | tee -a "$LOG"
+  [ $rc -eq 0 ] || status=1
 fi
 say "done, status $status"
 exit $status

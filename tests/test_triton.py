@@ -472,3 +472,65 @@ def test_opcheck(i):
         # under the interpreter
         utils = utils + ("test_aot_dispatch_dynamic",) if INTERPRET else utils
     torch.library.opcheck(op, args, kwargs, test_utils=utils)
+
+
+# ---------------------------------------------------------------------------------------
+# the eager fast path (eswn_ops/triton/_eager.py) against the registered ops
+def _eager_cases():
+    gen = torch.Generator().manual_seed(seed("eager"))
+    sizes = segments(gen, 9)
+    E = sum(sizes)
+    ptr = make_ptr(sizes)
+    perm = make_perm(E, gen, torch.int64)
+    x = rand_x(gen, (E, 5), torch.float64)
+    w = rand_x(gen, (4, 5), torch.float64)
+    b = rand_x(gen, (4,), torch.float64)
+    return [
+        ("segment_max", lambda x_, *_: T.segment_max(x_, ptr, perm)[0],
+         lambda x_, *_: torch.ops.eswn_ops.triton_segment_max(x_, ptr, perm)[0], (x,)),
+        ("linear_segment_max", lambda x_, w_, b_: T.linear_segment_max(x_, w_, b_, ptr, perm)[0],
+         lambda x_, w_, b_: torch.ops.eswn_ops.triton_linear_segment_max(x_, w_, b_, ptr,
+                                                                         perm)[0], (x, w, b)),
+        ("segment_mean_gather", lambda x_: T.segment_mean_gather(x_, ptr, perm),
+         lambda x_: torch.ops.eswn_ops.triton_segment_mean_gather(x_, ptr, perm), (x,)),
+        ("segment_softmax", lambda x_: T.segment_softmax(x_, ptr, perm, True),
+         lambda x_: torch.ops.eswn_ops.triton_segment_softmax(x_, ptr, perm, True), (x,)),
+    ]
+
+
+@pytest.mark.parametrize("i", range(4), ids=["segment_max", "linear_segment_max",
+                                            "segment_mean_gather", "segment_softmax"])
+def test_eager_path_equals_registered_op(i):
+    """Outputs and gradients bit-identical through the direct call and through torch.ops,
+    and the eager path records its own autograd node (not the op's)."""
+    name, eager, op, inputs = _eager_cases()[i]
+    leaves = [t.clone().requires_grad_(True) for t in inputs]
+    y = eager(*leaves)
+    assert type(y.grad_fn).__name__.startswith("_Eager"), type(y.grad_fn).__name__
+    wts = torch.linspace(-1, 1, y.numel(), dtype=y.dtype, device=y.device).view_as(y)
+    g_e = torch.autograd.grad((y * wts).sum(), leaves)
+    leaves2 = [t.clone().requires_grad_(True) for t in inputs]
+    y2 = op(*leaves2)
+    g_o = torch.autograd.grad((y2 * wts).sum(), leaves2)
+    assert torch.equal(y, y2), name
+    for a, b in zip(g_e, g_o):
+        assert torch.equal(a, b), name
+
+
+def test_eager_path_not_taken_under_a_dispatch_mode():
+    """Under FakeTensorMode the registered op (its fake kernel) answers: no kernel is run on
+    fake tensors."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    from eswn_ops.triton._eager import eager_ok
+
+    ptr = make_ptr([2, 0, 3])
+    x = torch.randn(5, 4, device=DEV)
+    assert eager_ok(x, ptr, None)
+    with FakeTensorMode() as mode:
+        fx = mode.from_tensor(x)
+        fptr = mode.from_tensor(ptr)
+        assert not eager_ok(fx, fptr, None)
+        out, arg = T.segment_max(fx, fptr, None)
+        assert out.shape == (3, 4) and arg.dtype == torch.int64
+        assert T.segment_softmax(fx, fptr, None, False).shape == (5, 4)

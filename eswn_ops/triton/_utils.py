@@ -291,6 +291,29 @@ def argmax_combine(v1, i1, v2, i2):
 
 
 @triton.jit
+def store_argmax(out_ptr, arg_ptr, perm_ptr, bv, bi, big, start, segs, sm, cols, cm, C,
+                 HAS_PERM: tl.constexpr, IDX64: tl.constexpr):
+    """Epilogue of the argmax kernels (segment_max, linear_segment_max): local winner bi
+    (``big`` where a segment had no row) -> the row id (through perm), value 0 and arg -1 for
+    empty segments; (SEGS, BLOCK_C) stores into the (S, C) outputs."""
+    found = (bi != big) & cm[None, :]
+    pos = start[:, None] + tl.where(found, bi, 0)
+    if HAS_PERM:
+        arg = tl.load(perm_ptr + pos, mask=found, other=-1).to(tl.int64)
+    else:
+        arg = pos.to(tl.int64)
+    arg = tl.where(found, arg, -1)
+    out = tl.where(found, bv, 0.0)
+    if IDX64:
+        off = segs.to(tl.int64)[:, None] * C + cols[None, :]
+    else:
+        off = segs[:, None] * C + cols[None, :]
+    om = sm[:, None] & cm[None, :]
+    tl.store(out_ptr + off, out.to(out_ptr.dtype.element_ty), mask=om)
+    tl.store(arg_ptr + off, arg, mask=om)
+
+
+@triton.jit
 def max_nan_combine(a, b):
     """max that propagates NaN (as torch.amax)."""
     return tl.maximum(a, b, propagate_nan=tl.PropagateNan.ALL)

@@ -29,12 +29,15 @@ import torch
 import triton
 import triton.language as tl
 from torch import Tensor
-from torch.library import triton_op, wrap_triton
+from torch.library import wrap_triton
 
+from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_combine, block_c, cdiv,
                                     check_float, check_segments, fits_int32, group_rows, pow2,
-                                    seg_group, seg_tile)
+                                    seg_group, seg_tile, store_argmax)
 
+# Tile settings per grouping: the faster of the candidates measured on the H100 by
+# benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
 CONFIG = {
     "src": dict(budget=1024, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2,
                 max_c=64, block_k=32),
@@ -87,21 +90,8 @@ def _lsm_fwd(x_ptr, w_ptr, b_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E,
         i3 = tl.where(m3, loc[None, :, None], BIG)
         tv, ti = tl.reduce((v, i3), 1, argmax_combine)
         bv, bi = argmax_combine(bv, bi, tv, ti)
-    found = (bi != BIG) & cm[None, :]
-    pos = start[:, None] + tl.where(found, bi, 0)
-    if HAS_PERM:
-        arg = tl.load(perm_ptr + pos, mask=found, other=-1).to(tl.int64)
-    else:
-        arg = pos.to(tl.int64)
-    arg = tl.where(found, arg, -1)
-    out = tl.where(found, bv, 0.0)
-    if IDX64:
-        off = segs.to(tl.int64)[:, None] * CMID + cols[None, :]
-    else:
-        off = segs[:, None] * CMID + cols[None, :]
-    om = sm[:, None] & cm[None, :]
-    tl.store(out_ptr + off, out.to(out_ptr.dtype.element_ty), mask=om)
-    tl.store(arg_ptr + off, arg, mask=om)
+    store_argmax(out_ptr, arg_ptr, perm_ptr, bv, bi, BIG, start, segs, sm, cols, cm, CMID,
+                 HAS_PERM, IDX64)
 
 
 @triton.jit
@@ -183,7 +173,7 @@ def _check_linear(x, weight, bias):
         raise TypeError("x, weight and bias must have the same dtype")
 
 
-@triton_op("eswn_ops::triton_linear_segment_max", mutates_args=())
+@triton_op_with_body("eswn_ops::triton_linear_segment_max")
 def _lsm_op(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
             perm: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     _check_linear(x, weight, bias)
@@ -223,7 +213,7 @@ def _lsm_fake(x, weight, bias, ptr, perm=None):
     return x.new_empty((S, C)), x.new_empty((S, C), dtype=torch.int64)
 
 
-@triton_op("eswn_ops::triton_linear_segment_max_backward", mutates_args=())
+@triton_op_with_body("eswn_ops::triton_linear_segment_max_backward")
 def _lsm_backward_op(grad_out: Tensor, arg: Tensor, x: Tensor,
                      weight: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     S, CMID = grad_out.shape
@@ -279,14 +269,19 @@ def _backward(ctx, grad_out, grad_arg):
 
 
 _lsm_op.register_autograd(_backward, setup_context=_setup)
+_LinearSegmentMaxEager = eager_function(_lsm_op, _setup, _backward)
 
 
 def linear_segment_max(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
                        perm: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """segment_max(x @ weight.T + bias, ptr, perm) without materialising the product."""
+    if eager_ok(x, weight, bias, ptr, perm):
+        return _LinearSegmentMaxEager.apply(x, weight, bias, ptr, perm)
     return torch.ops.eswn_ops.triton_linear_segment_max(x, weight, bias, ptr, perm)
 
 
 def linear_segment_max_backward(grad_out: Tensor, arg: Tensor, x: Tensor,
                                 weight: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    if eager_ok(grad_out, arg, x, weight):
+        return _lsm_backward_op.body(grad_out, arg, x, weight)
     return torch.ops.eswn_ops.triton_linear_segment_max_backward(grad_out, arg, x, weight)

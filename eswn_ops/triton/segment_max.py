@@ -25,13 +25,15 @@ import torch
 import triton
 import triton.language as tl
 from torch import Tensor
-from torch.library import triton_op, wrap_triton
+from torch.library import wrap_triton
 
+from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, argmax_combine, block_c, block_rows, cdiv,
-                                    check_float, check_segments, fits_int32, group_rows,
-                                    seg_group, seg_tile)
+                                    check_float, check_segments, fits_int32, group_rows, seg_group,
+                                    seg_tile, store_argmax)
 
-# Tile settings per grouping (benchmarks/tune_triton_ops.py sweeps them on the GPU).
+# Tile settings per grouping: the faster of the candidates measured on the H100 by
+# benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
 CONFIG = {
     "src": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
     "perm": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
@@ -61,21 +63,8 @@ def _segment_max_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E,
         i3 = tl.where(m3, loc[None, :, None], BIG)
         tv, ti = tl.reduce((v, i3), 1, argmax_combine)
         bv, bi = argmax_combine(bv, bi, tv, ti)
-    found = (bi != BIG) & cm[None, :]
-    pos = start[:, None] + tl.where(found, bi, 0)
-    if HAS_PERM:
-        arg = tl.load(perm_ptr + pos, mask=found, other=-1).to(tl.int64)
-    else:
-        arg = pos.to(tl.int64)
-    arg = tl.where(found, arg, -1)
-    out = tl.where(found, bv, 0.0)
-    if IDX64:
-        off = segs.to(tl.int64)[:, None] * C + cols[None, :]
-    else:
-        off = segs[:, None] * C + cols[None, :]
-    om = sm[:, None] & cm[None, :]
-    tl.store(out_ptr + off, out.to(out_ptr.dtype.element_ty), mask=om)
-    tl.store(arg_ptr + off, arg, mask=om)
+    store_argmax(out_ptr, arg_ptr, perm_ptr, bv, bi, BIG, start, segs, sm, cols, cm, C,
+                 HAS_PERM, IDX64)
 
 
 @triton.jit
@@ -91,7 +80,7 @@ def _segment_max_bwd(g_ptr, arg_ptr, gx_ptr, S, C, R,
     tl.store(gx_ptr + a * C + cols[None, :], g.to(gx_ptr.dtype.element_ty), mask=ok)
 
 
-@triton_op("eswn_ops::triton_segment_max", mutates_args=())
+@triton_op_with_body("eswn_ops::triton_segment_max")
 def _segment_max_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     check_float("x", x, 2)
     check_segments(x, ptr, perm)
@@ -120,7 +109,7 @@ def _segment_max_fake(x, ptr, perm=None):
     return x.new_empty((S, x.shape[1])), x.new_empty((S, x.shape[1]), dtype=torch.int64)
 
 
-@triton_op("eswn_ops::triton_segment_max_backward", mutates_args=())
+@triton_op_with_body("eswn_ops::triton_segment_max_backward")
 def _segment_max_backward_op(grad_out: Tensor, arg: Tensor, num_rows: int) -> Tensor:
     S, C = grad_out.shape
     grad_x = grad_out.new_zeros((num_rows, C))
@@ -154,12 +143,17 @@ def _backward(ctx, grad_out, grad_arg):
 
 
 _segment_max_op.register_autograd(_backward, setup_context=_setup)
+_SegmentMaxEager = eager_function(_segment_max_op, _setup, _backward)
 
 
 def segment_max(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """(out (S,C), arg (S,C) int64): per-segment max, first in segment order on ties."""
+    if eager_ok(x, ptr, perm):
+        return _SegmentMaxEager.apply(x, ptr, perm)
     return torch.ops.eswn_ops.triton_segment_max(x, ptr, perm)
 
 
 def segment_max_backward(grad_out: Tensor, arg: Tensor, num_rows: int) -> Tensor:
+    if eager_ok(grad_out, arg):
+        return _segment_max_backward_op.body(grad_out, arg, num_rows)
     return torch.ops.eswn_ops.triton_segment_max_backward(grad_out, arg, num_rows)

@@ -18,11 +18,14 @@ import torch
 import triton
 import triton.language as tl
 from torch import Tensor
-from torch.library import triton_op, wrap_triton
+from torch.library import wrap_triton
 
+from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
                                     group_rows, seg_group, seg_tile, zero_uncovered)
 
+# Tile settings per grouping: the faster of the candidates measured on the H100 by
+# benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
 CONFIG = {
     "src": dict(budget=4096, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=4),
     "perm": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
@@ -66,7 +69,7 @@ def _mean_gather_kernel(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
             tl.store(out_ptr + row[:, :, None] * C + cols[None, None, :], val, mask=m3)
 
 
-@triton_op("eswn_ops::triton_segment_mean_gather", mutates_args=())
+@triton_op_with_body("eswn_ops::triton_segment_mean_gather")
 def _mean_gather_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tensor:
     check_float("x", x, 2)
     check_segments(x, ptr, perm)
@@ -105,8 +108,11 @@ def _backward(ctx, grad):
 
 
 _mean_gather_op.register_autograd(_backward, setup_context=_setup)
+_MeanGatherEager = eager_function(_mean_gather_op, _setup, _backward)
 
 
 def segment_mean_gather(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tensor:
     """out[perm[p]] = mean of x over the segment holding position p; other rows 0."""
+    if eager_ok(x, ptr, perm):
+        return _MeanGatherEager.apply(x, ptr, perm)
     return torch.ops.eswn_ops.triton_segment_mean_gather(x, ptr, perm)

@@ -24,12 +24,16 @@ import torch
 import triton
 import triton.language as tl
 from torch import Tensor
-from torch.library import triton_op, wrap_triton
+from torch.library import wrap_triton
 
+from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
                                     group_rows, max_nan_combine, seg_group, seg_tile,
                                     zero_uncovered)
 
+# Tile settings per grouping: the faster of the candidates measured on the H100 by
+# benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2"); the
+# backward entries are the untuned starting point (the sweep times the forward only).
 CONFIG = {
     "src": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
     "perm": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2),
@@ -158,7 +162,7 @@ def _launch(kernel, key, tensors, ptr, perm, out, E, C, log, dtype):
         BLOCK_C=BC, num_warps=nw)
 
 
-@triton_op("eswn_ops::triton_segment_softmax", mutates_args=())
+@triton_op_with_body("eswn_ops::triton_segment_softmax")
 def _softmax_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None, log: bool = False) -> Tensor:
     check_float("x", x, 2)
     check_segments(x, ptr, perm)
@@ -176,7 +180,7 @@ def _softmax_fake(x, ptr, perm=None, log=False):
     return torch.empty_like(x, memory_format=torch.contiguous_format)
 
 
-@triton_op("eswn_ops::triton_segment_softmax_backward", mutates_args=())
+@triton_op_with_body("eswn_ops::triton_segment_softmax_backward")
 def _softmax_backward_op(grad_out: Tensor, out: Tensor, ptr: Tensor,
                          perm: Optional[Tensor] = None, log: bool = False) -> Tensor:
     E, C = out.shape
@@ -208,15 +212,20 @@ def _backward(ctx, grad):
 
 
 _softmax_op.register_autograd(_backward, setup_context=_setup)
+_SoftmaxEager = eager_function(_softmax_op, _setup, _backward)
 
 
 def segment_softmax(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None, log: bool = False) -> Tensor:
     """Per-segment, per-channel (log-)softmax of x (E, C). A 1-D x is treated as (E, 1)."""
     if x.dim() == 1:
-        return torch.ops.eswn_ops.triton_segment_softmax(x[:, None], ptr, perm, log)[:, 0]
+        return segment_softmax(x[:, None], ptr, perm, log)[:, 0]
+    if eager_ok(x, ptr, perm):
+        return _SoftmaxEager.apply(x, ptr, perm, log)
     return torch.ops.eswn_ops.triton_segment_softmax(x, ptr, perm, log)
 
 
 def segment_softmax_backward(grad_out: Tensor, out: Tensor, ptr: Tensor,
                              perm: Optional[Tensor] = None, log: bool = False) -> Tensor:
+    if eager_ok(grad_out, out, ptr, perm):
+        return _softmax_backward_op.body(grad_out, out, ptr, perm, log)
     return torch.ops.eswn_ops.triton_segment_softmax_backward(grad_out, out, ptr, perm, log)

@@ -1,0 +1,52 @@
+"""The eager fast path of the Triton segment ops.
+
+Every Triton op is registered with ``torch.library.triton_op`` so that torch.compile sees its
+kernels; that registration is also what ``torch.ops.eswn_ops.triton_*`` calls go through in
+eager mode, and its dispatch chain costs more host time than the kernel launch itself. Measured
+on the H100 (2026-12-14, segment_max at E = 262,144, benchmarks/tune_triton_ops.py): 74.8 us
+per ``torch.ops`` call against 20.9 us for the raw Triton launch, which put every Triton op at
+2.3-3x the compiled CUDA op at that size while the GPU work is ~10 us.
+
+So in plain eager mode the public Triton functions call the op's Python body directly, with
+its autograd formula (the same ``setup_context`` / ``backward`` pair registered on the op) in
+a ``torch.autograd.Function``. Under torch.compile, inside a torch dispatch mode (fake tensors,
+make_fx, functionalization), under functorch transforms, or with tensor subclasses, they call
+the registered op, whose behaviour is unchanged.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch.library import triton_op
+
+
+def triton_op_with_body(name: str) -> Callable:
+    """``triton_op(name, mutates_args=())`` that also keeps the plain body as ``op.body``."""
+
+    def deco(fn):
+        op = triton_op(name, fn, mutates_args=())
+        op.body = fn
+        return op
+
+    return deco
+
+
+def eager_ok(*args) -> bool:
+    """True when the op body may run directly (plain eager mode, plain tensors)."""
+    if torch.compiler.is_compiling():
+        return False
+    if torch._C._len_torch_dispatch_stack() or torch._C._are_functorch_transforms_active():
+        return False
+    return all(type(a) is torch.Tensor for a in args if isinstance(a, torch.Tensor))
+
+
+def eager_function(op, setup_context: Callable, backward: Callable):
+    """A torch.autograd.Function running ``op.body`` with the op's autograd formula."""
+    return type(
+        f"_Eager{op.body.__name__}",
+        (torch.autograd.Function,),
+        {"forward": staticmethod(op.body),
+         "setup_context": staticmethod(setup_context),
+         "backward": staticmethod(backward)},
+    )
