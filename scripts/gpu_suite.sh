@@ -80,7 +80,7 @@ if has tune; then
   say "tune: Triton segment-op tiles"
   timeout 200 python benchmarks/tune_triton_ops.py 2>&1 | tail -40 | tee -a "$LOG"
   say "tune: fused layer launch configuration"
-  timeout 240 python benchmarks/tune_fused.py 2>&1 | tee -a "$LOG"
+  timeout 240 python benchmarks/tune_fused.py --budget 200 2>&1 | tee -a "$LOG"
 fi
 if has quality; then  # not part of "all": a call of its own (about 10 minutes)
   say "quality study, gpu config"

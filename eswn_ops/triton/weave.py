@@ -49,8 +49,10 @@ MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE = 0, 1, 2
 
 # Targets for the number of programs per stream (each program owns NPP consecutive nodes).
 # b2 has the largest per-program partial (the weight gradients), so it uses fewer programs.
+# seg_warps / node_warps: warps per program of the segment and node kernels, whose tiles are
+# only BR x 16 to 32 wide (benchmarks/tune_fused.py sweeps them with the program counts).
 CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 512,
-          "node_programs": 4096, "block_r": 16}
+          "node_programs": 4096, "block_r": 16, "seg_warps": 4, "node_warps": 4}
 
 
 def supported(cross: str, device, dtype) -> bool:
@@ -155,7 +157,8 @@ class _WeaveFn(torch.autograd.Function):
             K.node_fwd_kernel[(QA + QB,)](
                 x1a, x1b, row_ptr, col_ptr, col_perm, FA, FB, P1A, P2A, P1B, P2B, w1, w2,
                 E, NA, NB, QA, npp, CO, CIN, CMID, COUT, OFF_O,
-                MODE=mode, IS_F64=f64, BR=BR, BO=BO, BM=BM, BC=BC)
+                MODE=mode, IS_F64=f64, BR=BR, BO=BO, BM=BM, BC=BC,
+                num_warps=CONFIG["node_warps"])
         else:
             FA = FB = dmy
         # 2. segment kernel
@@ -174,7 +177,8 @@ class _WeaveFn(torch.autograd.Function):
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, P1A, P2A, P1B, P2B,
             HA, ARGA, HB, ARGB, gA, gB, part, w1, b1, w2, b2,
             E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-            MODE=mode, STATS=train, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC)
+            MODE=mode, STATS=train, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
+            num_warps=CONFIG["seg_warps"])
         # 3. statistics (+ running-stat update)
         stat = torch.empty((2, 2, BC), dtype=acc, device=dev)
 
@@ -248,7 +252,8 @@ class _WeaveFn(torch.autograd.Function):
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, UA, UB, HA, HB,
             dgA, dgB, stat, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, part1, w2, b2,
             E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-            MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC)
+            MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
+            num_warps=CONFIG["seg_warps"])
         # 2. coefficients, dbn, dprelu
         coef = torch.empty((2, 3, BC), dtype=acc, device=dev)
         gbn = torch.empty((2, 2, COUT), dtype=dt, device=dev)
@@ -275,7 +280,8 @@ class _WeaveFn(torch.autograd.Function):
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, UA, UB, HA, ARGA, HB, ARGB,
             dgA, dgB, stat, coef, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, dxa, dxb, dua, dub,
             dfoa, dfob, part2, w1, w2, b2, E, NA, NB, PA2, npp2, CE, CO, CIN, CMID, COUT,
-            OFF_E, OFF_O, MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC)
+            OFF_E, OFF_O, MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
+            num_warps=CONFIG["seg_warps"])
         # 4. weight gradients
         gw = torch.empty((NW,), dtype=dt, device=dev)
         BLK = 64
@@ -306,7 +312,8 @@ class _WeaveFn(torch.autograd.Function):
                 dfa = dfb = ddist = _dummy(w1)
             K.fin_node_kernel[(QA + QB,)](
                 row_ptr, col_ptr, col_perm, dua, dub, dxa, dxb, ddist, dfoa, dfob, dfa, dfb,
-                E, NA, NB, QA, npp, CO, MODE=mode, IS_F64=f64, BR=BR, BO=BO)
+                E, NA, NB, QA, npp, CO, MODE=mode, IS_F64=f64, BR=BR, BO=BO,
+                num_warps=CONFIG["node_warps"])
             if mode == MODE_FIRST:
                 dstate = (dfa.to(state[0].dtype), dfb.to(state[1].dtype),
                           ddist.to(state[2].dtype))
