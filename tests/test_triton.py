@@ -527,6 +527,7 @@ def test_eager_path_not_taken_under_a_dispatch_mode():
     ptr = make_ptr([2, 0, 3])
     x = torch.randn(5, 4, device=DEV)
     assert eager_ok(x, ptr, None)
+    assert eager_ok(x, torch.nn.Parameter(torch.randn(3, 4, device=DEV)), ptr)
     with FakeTensorMode() as mode:
         fx = mode.from_tensor(x)
         fptr = mode.from_tensor(ptr)

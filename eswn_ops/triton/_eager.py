@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import Callable
 
 import torch
+from torch import nn
 from torch.library import triton_op
 
 
@@ -38,7 +39,10 @@ def eager_ok(*args) -> bool:
         return False
     if torch._C._len_torch_dispatch_stack() or torch._C._are_functorch_transforms_active():
         return False
-    return all(type(a) is torch.Tensor for a in args if isinstance(a, torch.Tensor))
+    return all(type(a) in _PLAIN for a in args if isinstance(a, torch.Tensor))
+
+
+_PLAIN = (torch.Tensor, nn.Parameter)  # subclasses (DTensor, ...) keep the op's dispatch
 
 
 def eager_function(op, setup_context: Callable, backward: Callable):
