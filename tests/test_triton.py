@@ -535,3 +535,26 @@ def test_eager_path_not_taken_under_a_dispatch_mode():
         out, arg = T.segment_max(fx, fptr, None)
         assert out.shape == (3, 4) and arg.dtype == torch.int64
         assert T.segment_softmax(fx, fptr, None, False).shape == (5, 4)
+
+
+def test_eager_path_launches_kernels_directly(monkeypatch):
+    """The direct call launches its kernels straight (wrap_triton's higher-order-op dispatch
+    off, as inside triton_op's own eager kernel): with it on, a launch costs more host time
+    than the op dispatch the fast path avoids."""
+    import importlib
+
+    from torch._library.triton import is_wrap_triton_enabled
+
+    mod = importlib.import_module("eswn_ops.triton.segment_max")
+    seen = []
+    orig = mod.wrap_triton
+
+    def recording(kernel):
+        seen.append(is_wrap_triton_enabled())
+        return orig(kernel)
+
+    monkeypatch.setattr(mod, "wrap_triton", recording)
+    x = torch.randn(5, 4, device=DEV, requires_grad=True)
+    out, _ = T.segment_max(x, make_ptr([2, 0, 3]), None)
+    out.sum().backward()
+    assert seen and not any(seen), seen

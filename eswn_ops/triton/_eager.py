@@ -15,6 +15,7 @@ the registered op, whose behaviour is unchanged.
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import torch
@@ -22,12 +23,26 @@ from torch import nn
 from torch.library import triton_op
 
 
+try:  # wrap_triton launches through a higher-order op unless this is off (triton_op's own
+    # eager kernel turns it off the same way): the direct call must too, or it gets slower
+    from torch._library.triton import set_wrap_triton_enabled
+except ImportError:  # pragma: no cover - older torch: no fast path
+    set_wrap_triton_enabled = None
+
+
 def triton_op_with_body(name: str) -> Callable:
-    """``triton_op(name, mutates_args=())`` that also keeps the plain body as ``op.body``."""
+    """``triton_op(name, mutates_args=())`` that also keeps the body as ``op.body``, callable
+    directly (kernels launched straight, as inside the op's eager kernel)."""
 
     def deco(fn):
         op = triton_op(name, fn, mutates_args=())
-        op.body = fn
+
+        @functools.wraps(fn)
+        def body(*args):
+            with set_wrap_triton_enabled(False):
+                return fn(*args)
+
+        op.body = body
         return op
 
     return deco
@@ -35,7 +50,7 @@ def triton_op_with_body(name: str) -> Callable:
 
 def eager_ok(*args) -> bool:
     """True when the op body may run directly (plain eager mode, plain tensors)."""
-    if torch.compiler.is_compiling():
+    if set_wrap_triton_enabled is None or torch.compiler.is_compiling():
         return False
     if torch._C._len_torch_dispatch_stack() or torch._C._are_functorch_transforms_active():
         return False
