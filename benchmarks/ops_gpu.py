@@ -33,6 +33,18 @@ def graph(E, deg, device):
     return [t.to(device) for t in (src, dst, row_ptr, col_perm, col_ptr)] + [na]
 
 
+def traffic(op: str, perm: bool, E: int, S: int, C: int, elem: int = 4) -> int:
+    """Bytes an op must move at least: inputs read once plus outputs written once (x (E, C),
+    ptr (S+1) int64, perm (E) int64 when grouped through it; segment_max / linear_segment_max
+    write (S, C) values and int64 args, the others an (E, C) output)."""
+    idx = (S + 1) * 8 + (E * 8 if perm else 0)
+    if op in ("segment_max", "linear_segment_max"):
+        return E * C * elem + idx + S * C * (elem + 8)
+    if op in ("segment_mean_gather", "segment_softmax"):
+        return 2 * E * C * elem + idx
+    raise ValueError(f"unknown op {op!r}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--sizes", type=int, nargs="+", default=[262144, 4194304])
@@ -54,26 +66,26 @@ def main(argv=None):
         x = torch.randn(E, C, device=dev)
         w = torch.randn(C, C, device=dev)
         b = torch.randn(C, device=dev)
-        f4 = 4
         cases = {
             "segment_max(src)": (lambda: eswn_ops.segment_max(x, row_ptr),
                                  lambda: torch_segment_max(x, src, na),
-                                 E * C * f4 + (S + 1) * 8 + S * C * (f4 + 8)),
+                                 traffic("segment_max", False, E, S, C)),
             "segment_max(dst,perm)": (lambda: eswn_ops.segment_max(x, col_ptr, col_perm),
                                       lambda: torch_segment_max(x, dst, na),
-                                      E * C * f4 + E * 8 + (S + 1) * 8 + S * C * (f4 + 8)),
+                                      traffic("segment_max", True, E, S, C)),
             "linear_segment_max(src)": (lambda: eswn_ops.linear_segment_max(x, w, b, row_ptr),
                                         lambda: torch_linear_segment_max(x, w, b, src, na),
-                                        E * C * f4 + (S + 1) * 8 + S * C * (f4 + 8)),
+                                        traffic("linear_segment_max", False, E, S, C)),
             "segment_mean_gather(dst,perm)": (
                 lambda: eswn_ops.segment_mean_gather(x, col_ptr, col_perm),
-                lambda: torch_mean_gather(x, dst, na), 2 * E * C * f4 + E * 8 + (S + 1) * 8),
+                lambda: torch_mean_gather(x, dst, na),
+                traffic("segment_mean_gather", True, E, S, C)),
             "segment_softmax(src)": (lambda: eswn_ops.segment_softmax(x, row_ptr),
                                      lambda: torch_softmax(x, src, na),
-                                     2 * E * C * f4 + (S + 1) * 8),
+                                     traffic("segment_softmax", False, E, S, C)),
             "segment_softmax(dst,perm)": (lambda: eswn_ops.segment_softmax(x, col_ptr, col_perm),
                                           lambda: torch_softmax(x, dst, na),
-                                          2 * E * C * f4 + E * 8 + (S + 1) * 8),
+                                          traffic("segment_softmax", True, E, S, C)),
         }
         for name, (ours, theirs, nbytes) in cases.items():
             row = dict(op=name, E=E, C=C, bytes=nbytes)

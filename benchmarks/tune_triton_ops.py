@@ -1,5 +1,5 @@
-"""Issue 5 (temporary): Triton segment ops v2 vs the compiled CUDA ops, with a small sweep of
-the Triton tile settings (module-level CONFIG dicts), in one GPU call (< 90 s).
+"""Triton segment ops vs the compiled CUDA ops, with a small sweep of the Triton tile settings
+(the module-level CONFIG dicts), in one GPU call (< 90 s).
 
     python benchmarks/tune_triton_ops.py [--sizes 262144 4194304] [--variants N] [--quick]
 
@@ -24,8 +24,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
 from eswn_ops import reference as R  # noqa: E402
-from benchmarks._timing import cuda_time  # noqa: E402
-from benchmarks.ops_gpu import graph  # noqa: E402
+from benchmarks._timing import copy_bandwidth, cuda_time  # noqa: E402
+from benchmarks.ops_gpu import graph, traffic  # noqa: E402
 
 import eswn_ops.triton  # noqa: E402,F401
 
@@ -33,11 +33,10 @@ MODS = {n: sys.modules[f"eswn_ops.triton.{n}"] for n in
         ("segment_max", "linear_segment_max", "segment_mean_gather", "segment_softmax")}
 U = sys.modules["eswn_ops.triton._utils"]
 
-BASE = dict(row_factor=1.0, min_r=4, max_r=64, max_segs=16)
-# (label, overrides) per grouping; the first is the shipped default. budget = elements of the
-# (SEGS, BLOCK_R, BLOCK_C) tile: with C = 16 and BLOCK_R = 32, 4096 -> 8 segments/program.
-# row_factor 1.5 -> BLOCK_R = 64 at 32 rows/segment on average (the dst segments, Poisson(32),
-# then fit one tile: the one-pass path).
+# (label, overrides) per grouping, tried after the shipped CONFIG of each op ("shipped", the
+# v0 of the summary). budget = elements of the (SEGS, BLOCK_R, BLOCK_C) tile: with C = 16 and
+# BLOCK_R = 32, 4096 -> 8 segments/program. row_factor 1.5 -> BLOCK_R = 64 at 32 rows/segment
+# on average (the dst segments, Poisson(32), then fit one tile: the one-pass path).
 VARIANTS = {
     "src": [("b4096 w4", dict(budget=4096, num_warps=4)),
             ("b2048 w2", dict(budget=2048, num_warps=2)),
@@ -67,13 +66,6 @@ def cpu_time(fn, warmup=1, repeats=1):
     for _ in range(repeats):
         fn()
     return (time.perf_counter() - t0) / repeats * 1e3
-
-
-def set_cfg(mod, key, over):
-    cfg = dict(mod.CONFIG[key])
-    cfg.update(BASE)
-    cfg.update(over)
-    mod.CONFIG[key] = cfg
 
 
 def compare(name, got, ref):
@@ -107,6 +99,7 @@ def main(argv=None):
     sync = torch.cuda.synchronize if gpu else (lambda: None)
     C = 16
     has_cuda = gpu and eswn_ops.compiled_has_cuda()
+    bw = copy_bandwidth() if gpu else float("nan")  # GB/s, bytes read + written
     print(f"card {torch.cuda.get_device_name() if gpu else 'cpu (smoke test)'}, torch "
           f"{torch.__version__}, compiled CUDA ops: {has_cuda}", flush=True)
     results = {}  # (op, E) -> dict(cuda=ms, variants=[(label, ms, ok, note)])
@@ -116,39 +109,32 @@ def main(argv=None):
         x = torch.randn(E, C, device=dev)
         w = torch.randn(C, C, device=dev)
         b = torch.randn(C, device=dev)
-        f4 = 4
         cases = [
             ("segment_max(src)", "segment_max", "src",
-             lambda: eswn_ops.segment_max(x, row_ptr), lambda: R.segment_max(x, row_ptr),
-             E * C * f4 + (S + 1) * 8 + S * C * (f4 + 8)),
+             lambda: eswn_ops.segment_max(x, row_ptr), lambda: R.segment_max(x, row_ptr)),
             ("segment_max(perm)", "segment_max", "perm",
              lambda: eswn_ops.segment_max(x, col_ptr, col_perm),
-             lambda: R.segment_max(x, col_ptr, col_perm),
-             E * C * f4 + E * 8 + (S + 1) * 8 + S * C * (f4 + 8)),
+             lambda: R.segment_max(x, col_ptr, col_perm)),
             ("linear_segment_max(src)", "linear_segment_max", "src",
              lambda: eswn_ops.linear_segment_max(x, w, b, row_ptr),
-             lambda: R.linear_segment_max(x, w, b, row_ptr),
-             E * C * f4 + (S + 1) * 8 + S * C * (f4 + 8)),
+             lambda: R.linear_segment_max(x, w, b, row_ptr)),
             ("linear_segment_max(perm)", "linear_segment_max", "perm",
              lambda: eswn_ops.linear_segment_max(x, w, b, col_ptr, col_perm),
-             lambda: R.linear_segment_max(x, w, b, col_ptr, col_perm),
-             E * C * f4 + E * 8 + (S + 1) * 8 + S * C * (f4 + 8)),
+             lambda: R.linear_segment_max(x, w, b, col_ptr, col_perm)),
             ("segment_mean_gather(perm)", "segment_mean_gather", "perm",
              lambda: eswn_ops.segment_mean_gather(x, col_ptr, col_perm),
-             lambda: R.segment_mean_gather(x, col_ptr, col_perm),
-             2 * E * C * f4 + E * 8 + (S + 1) * 8),
+             lambda: R.segment_mean_gather(x, col_ptr, col_perm)),
             ("segment_mean_gather(src)", "segment_mean_gather", "src",
              lambda: eswn_ops.segment_mean_gather(x, row_ptr),
-             lambda: R.segment_mean_gather(x, row_ptr), 2 * E * C * f4 + (S + 1) * 8),
+             lambda: R.segment_mean_gather(x, row_ptr)),
             ("segment_softmax(src)", "segment_softmax", "src",
-             lambda: eswn_ops.segment_softmax(x, row_ptr),
-             lambda: R.segment_softmax(x, row_ptr), 2 * E * C * f4 + (S + 1) * 8),
+             lambda: eswn_ops.segment_softmax(x, row_ptr), lambda: R.segment_softmax(x, row_ptr)),
             ("segment_softmax(perm)", "segment_softmax", "perm",
              lambda: eswn_ops.segment_softmax(x, col_ptr, col_perm),
-             lambda: R.segment_softmax(x, col_ptr, col_perm),
-             2 * E * C * f4 + E * 8 + (S + 1) * 8),
+             lambda: R.segment_softmax(x, col_ptr, col_perm)),
         ]
-        for name, mod_name, key, ours, ref_fn, nbytes in cases:
+        for name, mod_name, key, ours, ref_fn in cases:
+            nbytes = traffic(mod_name, key == "perm", E, S, C)
             if args.ops and not any(o in name for o in args.ops):
                 continue
             mod = MODS[mod_name]
@@ -159,9 +145,10 @@ def main(argv=None):
                     with eswn_ops.backend("compiled"):
                         row["cuda"] = timer(ours)
                 ref = ref_fn()
-                vlist = (LSM_VARIANTS if mod_name == "linear_segment_max" else VARIANTS)[key]
+                vlist = [("shipped", {})] + (LSM_VARIANTS if mod_name == "linear_segment_max"
+                                             else VARIANTS)[key]
                 for label, over in vlist[:nvar]:
-                    set_cfg(mod, key, over)
+                    mod.CONFIG[key] = dict(default, **over)
                     try:
                         with eswn_ops.backend("triton"):
                             got = ours()
@@ -197,14 +184,14 @@ def main(argv=None):
         print(f"  (elapsed {time.time() - t_start:.1f} s)", flush=True)
 
     print("\nSummary (ms; v0 = shipped default; best = fastest passing variant; "
-          "ratio = best / CUDA; %copy of 3005 GB/s)")
+          f"ratio = best / CUDA; %copy of the measured {bw:.0f} GB/s)")
     print(f"{'op':<27} {'E':>8} {'CUDA':>8} {'v0':>8} {'best':>8} {'ratio':>6} {'%copy':>6}  best variant")
     for (name, E), row in sorted(results.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         cuda = row.get("cuda", float("nan"))
         v0 = row["variants"][0][1] if row["variants"] else float("nan")
         best = min((v for v in row["variants"] if v[2]), key=lambda v: v[1], default=None)
         bms = best[1] if best else float("nan")
-        pc = row["bytes"] / (bms * 1e-3) / 3005e9 * 100 if best else float("nan")
+        pc = row["bytes"] / (bms * 1e-3) / (bw * 1e9) * 100 if best else float("nan")
         print(f"{name:<27} {E:>8} {cuda:>8.4f} {v0:>8.4f} {bms:>8.4f} {bms / cuda:>6.2f} "
               f"{pc:>5.0f}%  {best[0] + ' ' + str(best[4]) if best else '-'}")
 
@@ -286,8 +273,11 @@ def main(argv=None):
         print(f"  {dtype} C={Cx} int64={force64} perm={use_perm}: {'ok' if not bad else 'FAIL ' + str(bad)}",
               flush=True)
     U.FORCE_INT64 = False
-    print(f"  special values / int64 offsets / C in (5, 16, 150) / fp32+fp64: "
-          f"{'all ok' if ok_all else 'FAILURES above'}")
+    if args.no_extra:
+        print("  skipped (--no-extra)")
+    else:
+        print(f"  special values / int64 offsets / C in (5, 16, 150) / fp32+fp64: "
+              f"{'all ok' if ok_all else 'FAILURES above'}")
     print(f"\ntotal {time.time() - t_start:.1f} s")
 
 
