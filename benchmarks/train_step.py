@@ -37,7 +37,7 @@ def clustered_features(B, N, C, split, k, seed=0):
     return fa, fb, r
 
 
-def profile(model, step, label, rows=12):
+def profile(model, step, label, fa, fb, rows=12):
     from torch.profiler import ProfilerActivity, profile as prof
 
     with prof(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as p:
@@ -49,7 +49,6 @@ def profile(model, step, label, rows=12):
     print(f"--- profile: {label} (by CPU self time)")
     print(ka.table(sort_by="self_cpu_time_total", row_limit=rows, max_name_column_width=60))
     # where the wall time goes: edge selection alone, forward alone, forward + backward
-    fa, fb = model._bench_inputs
     with torch.no_grad():
         sel = cuda_time(lambda: model.select_edges(*_flat(fa, fb)), warmup=2, repeats=10)
     fwd = cuda_time(lambda: model(fa, fb), warmup=2, repeats=10)
@@ -95,8 +94,6 @@ def main(argv=None):
         model = ESWN(args.in_channels, split=16, layers=args.layers, channels=args.channels,
                      radius=r, **kw).to(dev).train()
 
-        model._bench_inputs = (fa, fb)
-
         def step():
             out = model(fa, fb)
             out.scores.square().mean().backward()
@@ -107,7 +104,7 @@ def main(argv=None):
             E, peak = peak_extra(step)
             ms = cuda_time(step, warmup=2, repeats=args.repeats)
             if args.profile:
-                profile(model, step, name)
+                profile(model, step, name, fa, fb)
         rows.append(dict(variant=name, E=E, ms=ms, peak_bytes=peak))
         print(json.dumps(rows[-1]), flush=True)
         del model

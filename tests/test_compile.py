@@ -134,11 +134,11 @@ def test_compiled_radius_keeps_value_checks():
 class _Net(torch.nn.Module):
     """A small model with ESWN inside: a feature projection, the matcher, a score head."""
 
-    def __init__(self, memory_efficient):
+    def __init__(self, memory_efficient, fused="auto"):
         super().__init__()
         self.proj = torch.nn.Linear(24, 24)
         self.eswn = ESWN(24, split=8, layers=2, channels=8, radius=1.2,
-                         memory_efficient=memory_efficient)
+                         memory_efficient=memory_efficient, fused=fused)
         self.temp = torch.nn.Parameter(torch.tensor(1.5))
 
     def forward(self, fa, fb, pa, pb):
@@ -234,20 +234,6 @@ def test_score_edges_fullgraph(memory_efficient, monkeypatch):
         torch.testing.assert_close(u, v, rtol=1e-9, atol=1e-11)
 
 
-class _FusedNet(torch.nn.Module):
-    """_Net with the fused Triton weaving layer forced (fused=True): on CPU it runs under the
-    Triton interpreter, on CUDA compiled."""
-
-    def __init__(self):
-        super().__init__()
-        self.proj = torch.nn.Linear(24, 24)
-        self.eswn = ESWN(24, split=8, layers=2, channels=8, radius=1.2, fused=True)
-
-    def forward(self, fa, fb, pa, pb):
-        s = self.eswn(self.proj(fa), self.proj(fb), pa, pb).scores
-        return (s.sin() + s * s).mean()
-
-
 @pytest.mark.skipif(not eswn_ops.triton_available(), reason="triton not available")
 @pytest.mark.parametrize("device", _DEVICES)
 def test_fused_layer_model_compiles_and_trains_like_eager(device):
@@ -255,7 +241,8 @@ def test_fused_layer_model_compiles_and_trains_like_eager(device):
     between the compiled regions, see eswn_ops.triton.weave._run_fused): losses and every
     gradient equal eager's over steps with different edge counts."""
     torch.manual_seed(0)
-    eager = _FusedNet().double().to(device)
+    # fused=True: on CPU under the Triton interpreter, on CUDA compiled
+    eager = _Net(True, fused=True).double().to(device)
     comp_model = copy.deepcopy(eager)
     comp = torch.compile(comp_model, dynamic=True, backend=BACKEND)
     for step, (na, nb) in enumerate([([7, 9], [9, 9]), ([6, 11], [8, 12])]):

@@ -55,14 +55,27 @@ def is_f64(dtype: torch.dtype) -> bool:
     return dtype == torch.float64
 
 
+# Host-side sizes in plain Python: triton.cdiv / triton.next_power_of_2 are
+# constexpr_functions, ~2-5 us per host call, and these run on every op call.
+def cdiv(a, b):
+    """ceil(a / b) for ints or SymInts."""
+    return (a + b - 1) // b
+
+
+def pow2(n: int) -> int:
+    """Smallest power of two >= n (n >= 1)."""
+    n = int(n)
+    return 1 if n <= 1 else 1 << (n - 1).bit_length()
+
+
 def block_c(c: int, cap: int = MAX_BLOCK_C) -> int:
-    return max(1, min(triton.next_power_of_2(max(int(c), 1)), cap))
+    return max(1, min(pow2(max(int(c), 1)), cap))
 
 
 def block_rows(bc: int, budget: int = 2048, cap: int = 32) -> int:
     """Rows per tile so that BLOCK_R * BLOCK_C stays near ``budget`` elements."""
     r = max(1, budget // max(bc, 1))
-    return max(1, min(triton.next_power_of_2(r), cap))
+    return max(1, min(pow2(r), cap))
 
 
 FLOAT_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
@@ -171,22 +184,10 @@ def any_zero(*ns) -> bool:
 
 
 # ----------------------------------------------------------------------------------------
-# v2 segment kernels: several segments per program (issue 5). Host helpers are plain Python
-# (triton.cdiv / triton.next_power_of_2 are constexpr_functions, ~2-5 us per host call).
+# v2 segment kernels: several segments per program (issue 5).
 # ----------------------------------------------------------------------------------------
 _INT32_LIMIT = 2 ** 31
 FORCE_INT64 = False  # tests: take the int64-offset code path at small sizes
-
-
-def cdiv(a, b):
-    """ceil(a / b) for ints or SymInts (no triton constexpr_function overhead)."""
-    return (a + b - 1) // b
-
-
-def pow2(n: int) -> int:
-    """Smallest power of two >= n (n >= 1), plain Python."""
-    n = int(n)
-    return 1 if n <= 1 else 1 << (n - 1).bit_length()
 
 
 def fits_int32(*extents) -> bool:

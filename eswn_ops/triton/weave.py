@@ -37,10 +37,9 @@ from __future__ import annotations
 from typing import Sequence, Tuple
 
 import torch
-import triton
 from torch import Tensor
 
-from eswn_ops.triton import _utils  # noqa: F401  (installs the interpreter compat patch)
+from eswn_ops.triton import _utils  # (importing it also installs the interpreter compat patch)
 from eswn_ops.triton import _weave_kernels as K
 
 __all__ = ["weave_layer", "supported", "CONFIG"]
@@ -68,7 +67,7 @@ def supported(cross: str, device, dtype) -> bool:
 
 
 def _pow2(c: int) -> int:
-    return max(16, triton.next_power_of_2(max(int(c), 1)))
+    return max(16, _utils.pow2(max(int(c), 1)))
 
 
 def _npp(n: int, target: int) -> int:
@@ -199,7 +198,7 @@ class _WeaveFn(torch.autograd.Function):
             MOMN_B=bn_b.momentum is None, IS_F64=f64, BP=128, BC=BC)
         # 4. normalisation + PReLU, in place
         BLOCK_E = 64
-        K.bn_apply_kernel[(triton.cdiv(E, BLOCK_E), 2)](
+        K.bn_apply_kernel[(_utils.cdiv(E, BLOCK_E), 2)](
             gA, gB, stat, bnaw, bnab, bnbw, bnbb, pw, E, COUT,
             IS_F64=f64, BLOCK_E=BLOCK_E, BC=BC)
 
@@ -285,7 +284,7 @@ class _WeaveFn(torch.autograd.Function):
         # 4. weight gradients
         gw = torch.empty((NW,), dtype=dt, device=dev)
         BLK = 64
-        K.sum_rows_kernel[(triton.cdiv(NW, BLK),)](part2, gw, PA2 + PB2, NW, BLOCK_P=64,
+        K.sum_rows_kernel[(_utils.cdiv(NW, BLK),)](part2, gw, PA2 + PB2, NW, BLOCK_P=64,
                                                    BLOCK_N=BLK)
         o = 0
         gw1 = gw[o:o + CMID * CIN].view(CMID, CIN)
@@ -299,7 +298,7 @@ class _WeaveFn(torch.autograd.Function):
         if mode == MODE_TRANSPOSE:
             BLK = 1024
             n = E * CE
-            K.fin_transpose_kernel[(triton.cdiv(n, BLK),)](dxa, dxb, dua, dub, n, BLOCK=BLK)
+            K.fin_transpose_kernel[(_utils.cdiv(n, BLK),)](dxa, dxb, dua, dub, n, BLOCK=BLK)
             dstate = (dxa, dxb)
         else:
             npp = _npp(max(NA, NB), CONFIG["node_programs"])
