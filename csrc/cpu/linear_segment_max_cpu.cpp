@@ -31,16 +31,12 @@
 #include <torch/library.h>
 
 #include <algorithm>
-#include <cstdlib>
 #include <type_traits>
 #include <vector>
 
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
-#define ESWN_LSM_AVX2 1
-#include <immintrin.h>
-#endif
 
 #include "cpu/reducer.h"
+#include "cpu/x86_dispatch.h"
 #include "eswn_ops/checks.h"
 
 namespace eswn_ops {
@@ -99,19 +95,7 @@ void linear_max_segments(const Seg& seg, const Rows& rows, const scalar_t* xd, c
 }
 
 
-#ifdef ESWN_LSM_AVX2
-bool use_avx2_fma() {
-  static const bool ok = [] {
-    const char* env = std::getenv("ESWN_OPS_CPU_BASELINE");
-    if (env != nullptr && env[0] == '1') return false;
-    __builtin_cpu_init();
-    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-  }();
-  return ok;
-}
-
-#define ESWN_AVX2 __attribute__((target("avx2,fma"), always_inline)) inline
-
+#ifdef ESWN_X86_SIMD
 // One ymm of outputs: 8 float lanes (positions tracked as int32 lanes) or 4 double lanes
 // (positions as int64 lanes), so positions and values blend with the same lane mask.
 struct SimdF32 {
@@ -284,7 +268,7 @@ __attribute__((target("avx2,fma"))) void linear_max_avx2(
   }
 }
 #undef ESWN_AVX2
-#endif  // ESWN_LSM_AVX2
+#endif  // ESWN_X86_SIMD
 
 }  // namespace
 
@@ -324,7 +308,7 @@ std::tuple<at::Tensor, at::Tensor> linear_segment_max_cpu(
     const scalar_t* xd = x.data_ptr<scalar_t>();
     scalar_t* od = out.data_ptr<scalar_t>();
     int64_t* ad = arg.data_ptr<int64_t>();
-#ifdef ESWN_LSM_AVX2
+#ifdef ESWN_X86_SIMD
     // The AVX2 kernel tracks positions as int32: segments of 2^31 rows or more (E >= 2^31) take
     // the generic path.
     if ((std::is_same<scalar_t, float>::value || std::is_same<scalar_t, double>::value) &&

@@ -50,6 +50,7 @@
 #include <tuple>
 #include <vector>
 
+#include "cpu/x86_dispatch.h"
 #include "eswn_ops/checks.h"
 
 namespace eswn_ops {
@@ -127,8 +128,7 @@ void sqdist4_default(ESWN_SQDIST4_ARGS) {
   ESWN_SQDIST4_CALL;
 }
 
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
-#define ESWN_X86_MULTIVERSION 1
+#ifdef ESWN_X86_SIMD
 template <typename T>
 __attribute__((target("avx2,fma"))) void sqdist4_avx2(ESWN_SQDIST4_ARGS) {
   ESWN_SQDIST4_CALL;
@@ -142,7 +142,7 @@ __attribute__((target("avx512f,avx512vl,avx2,fma,prefer-vector-width=512"))) voi
 
 template <typename T>
 Sqdist4Fn<T> pick_sqdist4() {
-#ifdef ESWN_X86_MULTIVERSION
+#ifdef ESWN_X86_SIMD
   __builtin_cpu_init();
   if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl")) {
     return &sqdist4_avx512<T>;

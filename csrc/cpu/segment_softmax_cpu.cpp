@@ -28,18 +28,14 @@
 
 #include <atomic>
 #include <cmath>
-#include <cstdlib>
 #include <cstring>
 #include <memory>
 #include <type_traits>
 #include <vector>
 
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
-#define ESWN_SMX_AVX2 1
-#include <immintrin.h>
-#endif
 
 #include "cpu/reducer.h"
+#include "cpu/x86_dispatch.h"
 #include "eswn_ops/checks.h"
 
 namespace eswn_ops {
@@ -76,19 +72,7 @@ void zero_unmapped_rows(const at::Tensor& perm, at::Tensor& out) {
   });
 }
 
-#ifdef ESWN_SMX_AVX2
-bool use_avx2_fma() {
-  static const bool ok = [] {
-    const char* env = std::getenv("ESWN_OPS_CPU_BASELINE");
-    if (env != nullptr && env[0] == '1') return false;
-    __builtin_cpu_init();
-    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-  }();
-  return ok;
-}
-
-#define ESWN_AVX2 __attribute__((target("avx2,fma"), always_inline)) inline
-
+#ifdef ESWN_X86_SIMD
 // exp of 8 floats. x is clamped to [-104, 89] (exp(-104) rounds to 0, exp(89) overflows to inf);
 // n = round(x / ln2), r = x - n*ln2 (two-part ln2, exact first product), exp(r) by the Cephes
 // degree-6 polynomial on |r| <= ln2/2, then * 2^(n - n/2) * 2^(n/2) (each factor a normal float).
@@ -271,7 +255,7 @@ __attribute__((target("avx2,fma"))) void softmax_backward_f32_avx2(
   }
 }
 #undef ESWN_AVX2
-#endif  // ESWN_SMX_AVX2
+#endif  // ESWN_X86_SIMD
 
 }  // namespace
 
@@ -296,7 +280,7 @@ at::Tensor segment_softmax_cpu(const at::Tensor& x_in, const at::Tensor& ptr_in,
     constexpr bool store_exp = std::is_same<acc_t, scalar_t>::value;
     const scalar_t* xd = x.data_ptr<scalar_t>();
     scalar_t* od = out.data_ptr<scalar_t>();
-#ifdef ESWN_SMX_AVX2
+#ifdef ESWN_X86_SIMD
     if (std::is_same<scalar_t, float>::value && use_avx2_fma()) {
       const float* xf = reinterpret_cast<const float*>(xd);
       float* of = reinterpret_cast<float*>(od);
@@ -392,7 +376,7 @@ at::Tensor segment_softmax_backward_cpu(const at::Tensor& grad_out_in, const at:
     using acc_t = at::opmath_type<scalar_t>;
     const scalar_t* gd = grad_out.data_ptr<scalar_t>();
     const scalar_t* yd = out.data_ptr<scalar_t>();
-#ifdef ESWN_SMX_AVX2
+#ifdef ESWN_X86_SIMD
     if (std::is_same<scalar_t, float>::value && use_avx2_fma()) {
       const float* gf = reinterpret_cast<const float*>(gd);
       const float* yf = reinterpret_cast<const float*>(yd);
