@@ -33,23 +33,29 @@ if has build; then
   python -c "import eswn_ops; print('compiled CUDA kernels:', eswn_ops.compiled_has_cuda(), 'triton:', eswn_ops.triton_available())" 2>&1 | tee -a "$LOG"
 fi
 
-if has test; then
+run_selfchecks() {
   say "cuda selfcheck"
   timeout 300 python tests/cuda_selfcheck.py > "$OUT/selfcheck.log" 2>&1; rc=$?
   grep -E "FAIL|Error|error" "$OUT/selfcheck.log" | head -30 | tee -a "$LOG"; tail -3 "$OUT/selfcheck.log" | tee -a "$LOG"
   [ $rc -eq 0 ] || status=1
-  # the kernel variants kept for comparison: the radius v1 kernels, the v2 screen with no
-  # bitmask (recompute path) and with a 4 KiB mask (rows split at the budget), segment ops v2
-  variants=("ESWN_RADIUS_VARIANT=old -k radius" "ESWN_RADIUS_MASK_BYTES=0 -k radius"
-            "ESWN_RADIUS_MASK_BYTES=4096 -k radius")
-  $HAS_SEG_V2 && variants+=("ESWN_SEG_VARIANT=v2 -k segment")
+  # the kernel variants kept for comparison ("environment;arguments"): the radius v1 kernels,
+  # the v2 screen with no bitmask (recompute path) and with a 4 KiB mask (rows split at the
+  # budget), the segment ops v2 at the automatic and at the smallest and a large warp share
+  local variants=("ESWN_RADIUS_VARIANT=old;-k radius" "ESWN_RADIUS_MASK_BYTES=0;-k radius"
+                  "ESWN_RADIUS_MASK_BYTES=4096;-k radius")
+  $HAS_SEG_V2 && variants+=("ESWN_SEG_VARIANT=v2;-k segment"
+                            "ESWN_SEG_VARIANT=v2 ESWN_SEG_V2_ROWS_PER_WARP=64;-k segment"
+                            "ESWN_SEG_VARIANT=v2 ESWN_SEG_V2_ROWS_PER_WARP=8192;-k segment")
   for v in "${variants[@]}"; do
-    read -r ev k pat <<< "$v"
-    echo "--- selfcheck $ev $k $pat" >> "$OUT/selfcheck.log"
-    env "$ev" timeout 200 python tests/cuda_selfcheck.py $k $pat >> "$OUT/selfcheck.log" 2>&1; rc=$?
-    echo "selfcheck $ev $pat: exit $rc ($(tail -1 "$OUT/selfcheck.log"))" | tee -a "$LOG"
+    local evs=${v%%;*} args=${v#*;}
+    echo "--- selfcheck $evs $args" >> "$OUT/selfcheck.log"
+    env $evs timeout 200 python tests/cuda_selfcheck.py $args >> "$OUT/selfcheck.log" 2>&1; rc=$?
+    echo "selfcheck $evs $args: exit $rc ($(tail -1 "$OUT/selfcheck.log"))" | tee -a "$LOG"
     [ $rc -eq 0 ] || status=1
   done
+}
+
+run_pytest() {
   say "pytest (the CUDA tests: cuda-compiled / cuda-triton backends, Triton on the card, fused layer, fuzzer, compile)"
   # CPU-only tests (DDP over gloo, the quality study, the CPU backend matrix) run in CI; -v names
   # every result as it lands, so a run cut by its time limit still says what failed
@@ -61,24 +67,52 @@ if has test; then
   timeout ${PYTEST_TIMEOUT:-420} python -m pytest -v -p no:cacheprovider --tb=short -rfE \
     "${args[@]}" > "$OUT/pytest.log" 2>&1; rc=$?
   grep -E "^(FAILED|ERROR)| FAILED | ERROR |passed|failed" "$OUT/pytest.log" | tail -40 | tee -a "$LOG"
+  echo "pytest exit $rc" | tee -a "$LOG"
   [ $rc -eq 0 ] || status=1
-fi
+}
 
-if has memcheck; then
+run_memcheck() {
   say "compute-sanitizer memcheck (op self-check)"
   timeout ${MEMCHECK_TIMEOUT:-400} compute-sanitizer --tool memcheck --error-exitcode 99 --print-limit 20 \
     python tests/cuda_selfcheck.py ${MEMCHECK_ARGS:-} >> "$OUT/selfcheck.log" 2>&1; rc=$?
   grep -E "ERROR SUMMARY|Invalid|FAIL" "$OUT/selfcheck.log" | tail -20 | tee -a "$LOG"
   echo "memcheck exit $rc" | tee -a "$LOG"
   [ $rc -eq 0 ] || status=1
-fi
+  if $HAS_SEG_V2; then
+    say "compute-sanitizer memcheck (segment ops v2)"
+    ESWN_SEG_VARIANT=v2 timeout ${MEMCHECK_TIMEOUT:-400} compute-sanitizer --tool memcheck \
+      --error-exitcode 99 --print-limit 20 python tests/cuda_selfcheck.py -k segment \
+      >> "$OUT/selfcheck.log" 2>&1; rc=$?
+    grep -E "ERROR SUMMARY|Invalid|FAIL" "$OUT/selfcheck.log" | tail -5 | tee -a "$LOG"
+    echo "memcheck (segment v2) exit $rc" | tee -a "$LOG"
+    [ $rc -eq 0 ] || status=1
+  fi
+}
 
-if has large; then
+run_large() {
   say "large inputs (E x C > 2^31)"
   for be in compiled triton; do
     timeout 150 python benchmarks/gpu_large.py --backend $be 2>&1 | tail -16 | tee -a "$LOG"; rc=${PIPESTATUS[0]}
     [ $rc -eq 0 ] || status=1
   done
+  if $HAS_SEG_V2; then  # v2 against v1 at E up to 1M, and v2 independent of its warp share
+    say "segment ops v2 against v1 (tests/cuda_seg_v2_check.py)"
+    timeout 150 python tests/cuda_seg_v2_check.py 2>&1 | tail -12 | tee -a "$LOG"; rc=${PIPESTATUS[0]}
+    [ $rc -eq 0 ] || status=1
+  fi
+}
+
+# PARALLEL_TESTS=1: pytest runs beside the self-checks, memcheck and the large inputs (all
+# correctness checks, none timed), so that one device call holds them all
+pytest_pid=
+if has test && [ "${PARALLEL_TESTS:-0}" = 1 ]; then
+  ( status=0; run_pytest; echo $status > "$OUT/.pytest_status" ) & pytest_pid=$!
+elif has test; then run_pytest; fi
+has test && run_selfchecks
+has memcheck && run_memcheck
+has large && run_large
+if [ -n "$pytest_pid" ]; then
+  wait $pytest_pid; [ "$(cat "$OUT/.pytest_status" 2>/dev/null)" = 0 ] || status=1; rm -f "$OUT/.pytest_status"
 fi
 
 if has bench; then

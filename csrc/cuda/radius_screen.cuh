@@ -17,6 +17,7 @@
 //                      writing their edges
 #pragma once
 
+#include "async_copy.cuh"
 #include "radius_edges.cuh"
 
 namespace eswn_ops {
@@ -49,27 +50,6 @@ struct ScreenConsts {
 };
 
 // ---- PTX helpers (sm_80+) ----------------------------------------------------------------
-
-__device__ __forceinline__ uint32_t smem_addr(const void* p) {
-  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
-}
-
-// 16 bytes global -> shared, L1 bypassed; bytes < 16 zero-fills the rest (0: nothing is read).
-__device__ __forceinline__ void cp_async16(uint32_t dst, const void* src, uint32_t bytes) {
-  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(dst), "l"(src), "r"(bytes)
-               : "memory");
-}
-__device__ __forceinline__ void cp_async4(uint32_t dst, const void* src, uint32_t bytes) {
-  asm volatile("cp.async.ca.shared.global [%0], [%1], 4, %2;\n" ::"r"(dst), "l"(src), "r"(bytes)
-               : "memory");
-}
-__device__ __forceinline__ void cp_async_commit() {
-  asm volatile("cp.async.commit_group;\n" ::: "memory");
-}
-template <int N>
-__device__ __forceinline__ void cp_async_wait() {
-  asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
-}
 
 // Four 8x8 b16 matrices = four 8-row x 4-float tiles; lane l gives the row address of matrix
 // l/8 and receives element (row l/4, float l%4) of each.

@@ -1,7 +1,20 @@
 // CUDA implementations of the segment ops: segment_max(+backward), linear_segment_max
 // (+backward), segment_mean_gather, segment_softmax(+backward). Kernels live in the per-op
 // headers; this file holds the host wrappers and the registration. No host synchronisation.
+//
+// Forward variants of segment_max, linear_segment_max and segment_softmax: the environment
+// variable ESWN_SEG_VARIANT (read once, at the first call) selects "v1" (default: the kernels
+// of segment_max.cuh / linear_segment_max.cuh / segment_softmax.cuh) or "v2" (segment_v2.cuh,
+// unmeasured on a GPU; it covers float32 / float64 and moderate channel counts and falls back
+// to v1 elsewhere, see segment_v2.cuh). Any other value raises a ValueError at every call of
+// these ops. Backward kernels and segment_mean_gather have one variant. For tests,
+// ESWN_SEG_V2_ROWS_PER_WARP sets the positions per warp of v2 (its results do not depend on it).
 #include <torch/library.h>
+
+#include <algorithm>
+#include <cstdlib>
+#include <stdexcept>
+#include <string>
 
 #include "eswn_ops/checks.h"
 
@@ -9,6 +22,7 @@
 #include "segment_max.cuh"
 #include "segment_mean_gather.cuh"
 #include "segment_softmax.cuh"
+#include "segment_v2.cuh"
 
 namespace eswn_ops {
 namespace cuda {
@@ -59,6 +73,149 @@ bool use_vec(int64_t C, std::initializer_list<const void*> ptrs) {
   return true;
 }
 
+// ------------------------------------------------------------------ variant selection (v1 / v2)
+enum class SegVariant { kV1, kV2 };
+
+SegVariant seg_variant() {
+  static const std::string raw = [] {
+    const char* e = std::getenv("ESWN_SEG_VARIANT");
+    return std::string(e != nullptr ? e : "");
+  }();
+  if (raw.empty() || raw == "v1") return SegVariant::kV1;
+  if (raw == "v2") return SegVariant::kV2;
+  TORCH_CHECK_VALUE(false, "ESWN_SEG_VARIANT must be \"v1\" (the default) or \"v2\", got \"", raw,
+                    "\"");
+  return SegVariant::kV1;
+}
+
+// Optional ESWN_SEG_V2_ROWS_PER_WARP (read once): the nominal positions per warp of the v2
+// kernels (rounded up to a multiple of 64, at most 65536); unset or 0: chosen from E and the
+// device. For tests: v2 results do not depend on it.
+int64_t v2_rows_per_warp() {
+  static const std::string raw = [] {
+    const char* e = std::getenv("ESWN_SEG_V2_ROWS_PER_WARP");
+    return std::string(e != nullptr ? e : "");
+  }();
+  if (raw.empty()) return 0;
+  int64_t v = -1;
+  size_t used = 0;
+  try {
+    v = std::stoll(raw, &used);
+  } catch (const std::exception&) {
+    v = -1;
+  }
+  TORCH_CHECK_VALUE(used == raw.size() && v >= 0,
+                    "ESWN_SEG_V2_ROWS_PER_WARP must be a non-negative integer, got \"", raw, "\"");
+  return v;
+}
+
+template <typename scalar_t>
+constexpr bool v2_dtype() {
+  return std::is_same<scalar_t, float>::value || std::is_same<scalar_t, double>::value;
+}
+
+// segment_max / segment_softmax v2: 2 <= C, rows of at most 128 bytes, at least one row.
+inline bool v2_rows_ok(int64_t E, int64_t C, size_t elem) {
+  return E > 0 && C >= 2 && C * static_cast<int64_t>(elem) <= 128;
+}
+
+template <typename K>
+void v2_set_smem(K kfn, size_t smem) {
+  if (smem > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                        static_cast<int>(smem)));
+}
+
+template <typename scalar_t, typename ptr_t, typename perm_t>
+void segment_max_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t* qp, scalar_t* op,
+                           int64_t* ap, int64_t S, int64_t E, int64_t C, cudaStream_t stream) {
+  constexpr int VM = max_vec<scalar_t>();
+  const bool vec = use_vec<scalar_t>(C, {xp, op});
+  const int VEC = vec ? VM : 1;
+  const int Ci = static_cast<int>(C);
+  const int CS = (Ci + VEC - 1) / VEC * VEC;
+  const int G = lanes_for(C / VEC);
+  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
+  const size_t smem = v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
+  auto kfn = vec ? v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM>
+                 : v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
+  v2_set_smem(kfn, smem);
+  kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, pp, qp, op, ap, S, E, Ci, CS, G, g.T, g.nw);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename scalar_t, typename ptr_t, typename perm_t>
+void segment_softmax_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t* qp,
+                               scalar_t* op, int64_t S, int64_t E, int64_t C, bool log,
+                               cudaStream_t stream) {
+  constexpr int VM = max_vec<scalar_t>();
+  const bool vec = use_vec<scalar_t>(C, {xp, op});
+  const int VEC = vec ? VM : 1;
+  const int Ci = static_cast<int>(C);
+  const int CS = (Ci + VEC - 1) / VEC * VEC;
+  const int G = lanes_for(C / VEC);
+  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
+  const size_t smem = v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
+  auto kfn = vec ? v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, VM>
+                 : v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
+  v2_set_smem(kfn, smem);
+  kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, pp, qp, op, S, E, Ci, CS, G, g.T, g.nw, log);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// linear_segment_max v2: float32 with Cin, Cmid <= 32, float64 with Cin, Cmid <= 16.
+template <typename scalar_t>
+bool linear_v2_ok(int64_t E, int64_t Cin, int64_t Cmid) {
+  const int64_t lim = sizeof(scalar_t) == 4 ? 32 : 16;
+  return E > 0 && Cin >= 1 && Cmid >= 1 && Cin <= lim && Cmid <= lim;
+}
+
+template <typename scalar_t, typename ptr_t, typename perm_t>
+void linear_segment_max_v2_launch(const scalar_t* xp, const scalar_t* wp, const scalar_t* bp,
+                                  const ptr_t* pp, const perm_t* qp, scalar_t* op, int64_t* ap,
+                                  int64_t S, int64_t E, int64_t Cin64, int64_t Cmid64,
+                                  cudaStream_t stream) {
+  constexpr int VM = max_vec<scalar_t>();
+  const int Cin = static_cast<int>(Cin64);
+  const int Cmid = static_cast<int>(Cmid64);
+  const bool vec = use_vec<scalar_t>(Cin, {xp});
+  const int CM = Cmid <= 16 ? 16 : 32;
+  // Row stride of the shared row buffer: holds a row of x and then its y (CM values); for
+  // 16-byte rows an odd number of 16-byte units, else an odd number of elements (conflict-free
+  // lane-per-row shared loads).
+  int CS;
+  if (vec) {
+    CS = std::max((Cin + VM - 1) / VM * VM, CM);
+    if (((static_cast<size_t>(CS) * sizeof(scalar_t)) / 16) % 2 == 0) CS += VM;
+  } else {
+    CS = std::max(Cin, CM) | 1;
+  }
+  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
+  const size_t smem = v2::linear_v2_weight_bytes<scalar_t>(Cin, CM) +
+                      v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
+  const size_t optin = at::cuda::getCurrentDeviceProperties()->sharedMemPerBlockOptin;
+  TORCH_CHECK(smem <= optin, "linear_segment_max (CUDA v2): ", smem,
+              " bytes of shared memory needed, ", optin, " available");
+  auto launch = [&](auto kfn) {
+    v2_set_smem(kfn, smem);
+    kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, wp, bp, pp, qp, op, ap, S, E, Cin, Cmid,
+                                                  CS, g.T, g.nw);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if constexpr (sizeof(scalar_t) == 4) {
+    if (CM == 16) {
+      if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 16>);
+      else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 16>);
+    } else {
+      if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 32>);
+      else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 32>);
+    }
+  } else {
+    if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 16>);
+    else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 16>);
+  }
+}
+
 // ------------------------------------------------------------------ segment_max
 std::tuple<at::Tensor, at::Tensor> segment_max_cuda(const at::Tensor& x_in,
                                                     const at::Tensor& ptr_in,
@@ -70,12 +227,21 @@ std::tuple<at::Tensor, at::Tensor> segment_max_cuda(const at::Tensor& x_in,
   if (in.S == 0 || in.C == 0) return {out, arg};
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const unsigned grid = grid_for(in.S, kSegWarpsPerBlock);
+  const bool want_v2 = seg_variant() == SegVariant::kV2;
   ESWN_DISPATCH_FEATURES(in.x.scalar_type(), "segment_max_cuda", [&] {
     dispatch_ptr_perm(in.ptr, in.perm_p(), [&](auto ptag, auto qtag) {
       using ptr_t = decltype(ptag);
       using perm_t = decltype(qtag);
       constexpr int VM = max_vec<scalar_t>();
       const scalar_t* xp = in.E > 0 ? in.x.data_ptr<scalar_t>() : nullptr;
+      if constexpr (v2_dtype<scalar_t>()) {
+        if (want_v2 && v2_rows_ok(in.E, in.C, sizeof(scalar_t))) {
+          segment_max_v2_launch<scalar_t, ptr_t, perm_t>(
+              xp, in.ptr.data_ptr<ptr_t>(), perm_ptr<perm_t>(in.perm_p()),
+              out.data_ptr<scalar_t>(), arg.data_ptr<int64_t>(), in.S, in.E, in.C, stream);
+          return;
+        }
+      }
       if (use_vec<scalar_t>(in.C, {xp, out.data_ptr()})) {
         segment_max_kernel<scalar_t, ptr_t, perm_t, VM><<<grid, kSegWarpsPerBlock * 32, 0, stream>>>(
             xp, in.ptr.data_ptr<ptr_t>(), perm_ptr<perm_t>(in.perm_p()),
@@ -151,6 +317,7 @@ std::tuple<at::Tensor, at::Tensor> linear_segment_max_cuda(
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const int64_t CmidP = ceil_div(Cmid, kLinCh) * kLinCh;
   const size_t optin = at::cuda::getCurrentDeviceProperties()->sharedMemPerBlockOptin;
+  const bool want_v2 = seg_variant() == SegVariant::kV2;
   ESWN_DISPATCH_FEATURES(in.x.scalar_type(), "linear_segment_max_cuda", [&] {
     using acc = acc_t<scalar_t>;
     int64_t wpb = 8;
@@ -161,6 +328,15 @@ std::tuple<at::Tensor, at::Tensor> linear_segment_max_cuda(
     dispatch_ptr_perm(in.ptr, in.perm_p(), [&](auto ptag, auto qtag) {
       using ptr_t = decltype(ptag);
       using perm_t = decltype(qtag);
+      if constexpr (v2_dtype<scalar_t>()) {
+        if (want_v2 && linear_v2_ok<scalar_t>(in.E, Cin, Cmid)) {
+          linear_segment_max_v2_launch<scalar_t, ptr_t, perm_t>(
+              in.x.data_ptr<scalar_t>(), weight.data_ptr<scalar_t>(), bias.data_ptr<scalar_t>(),
+              in.ptr.data_ptr<ptr_t>(), perm_ptr<perm_t>(in.perm_p()), out.data_ptr<scalar_t>(),
+              arg.data_ptr<int64_t>(), in.S, in.E, Cin, Cmid, stream);
+          return;
+        }
+      }
       auto kfn = linear_segment_max_kernel<scalar_t, ptr_t, perm_t>;
       if (smem > 48 * 1024)
         C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
@@ -288,6 +464,7 @@ at::Tensor segment_softmax_cuda(const at::Tensor& x_in, const at::Tensor& ptr_in
   auto out = at::empty_like(in.x);
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const unsigned grid = grid_for(in.S, kSegWarpsPerBlock);
+  const bool want_v2 = seg_variant() == SegVariant::kV2;
   ESWN_DISPATCH_FEATURES(in.x.scalar_type(), "segment_softmax_cuda", [&] {
     dispatch_ptr_perm(in.ptr, in.perm_p(), [&](auto ptag, auto qtag) {
       using ptr_t = decltype(ptag);
@@ -298,6 +475,13 @@ at::Tensor segment_softmax_cuda(const at::Tensor& x_in, const at::Tensor& ptr_in
       const perm_t* qp = perm_ptr<perm_t>(in.perm_p());
       scalar_t* op = out.data_ptr<scalar_t>();
       launch_zero_uncovered(op, pp, qp, in.S, in.E, in.C, stream);
+      if constexpr (v2_dtype<scalar_t>()) {
+        if (want_v2 && v2_rows_ok(in.E, in.C, sizeof(scalar_t))) {
+          segment_softmax_v2_launch<scalar_t, ptr_t, perm_t>(xp, pp, qp, op, in.S, in.E, in.C,
+                                                              log, stream);
+          return;
+        }
+      }
       if (use_vec<scalar_t>(in.C, {xp, op})) {
         segment_softmax_kernel<scalar_t, ptr_t, perm_t, VM>
             <<<grid, kSegWarpsPerBlock * 32, 0, stream>>>(xp, pp, qp, op, in.S, in.E, in.C,

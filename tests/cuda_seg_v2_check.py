@@ -1,7 +1,7 @@
 #!/usr/bin/env python
-"""GPU check of the v2 segment kernels (written without a GPU; not run).
+"""GPU check of the v2 segment kernels against v1 (run by scripts/gpu_suite.sh, step large).
 
-    python /tmp/v2_gpu_check.py            # from the repo root, extension built
+    python tests/cuda_seg_v2_check.py      # from the repo root, extension built
 Runs each case in a child process per variant (ESWN_SEG_VARIANT is read once per process),
 saves the outputs, and compares v2 against v1: segment_max / linear_segment_max bit for bit
 (values and arg), segment_softmax within 1e-5 relative (different summation order), plus v2

@@ -76,6 +76,7 @@
 //  in the scan.
 #pragma once
 
+#include "async_copy.cuh"
 #include "linear_segment_max.cuh"
 #include "segment_max.cuh"
 #include "segment_softmax.cuh"
@@ -90,26 +91,6 @@ constexpr int kRows = 64;              // rows per batch at most
 constexpr int kMaxSegs = 31;           // segments per batch at most (one chunk of 32 offsets)
 constexpr int kRing = 3;               // batch descriptors / perm slices in flight
 constexpr int kXBufs = 2;              // row buffers
-
-// ------------------------------------------------------------------ cp.async
-template <int BYTES>
-__device__ __forceinline__ void cp_async(void* smem, const void* gmem) {
-  static_assert(BYTES == 4 || BYTES == 8 || BYTES == 16, "cp.async size");
-  const unsigned s = static_cast<unsigned>(__cvta_generic_to_shared(smem));
-  if constexpr (BYTES == 16) {
-    asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(s), "l"(gmem) : "memory");
-  } else {
-    asm volatile("cp.async.ca.shared.global [%0], [%1], %2;\n" ::"r"(s), "l"(gmem), "n"(BYTES)
-                 : "memory");
-  }
-}
-__device__ __forceinline__ void cp_async_commit() {
-  asm volatile("cp.async.commit_group;\n" ::: "memory");
-}
-template <int N>
-__device__ __forceinline__ void cp_async_wait() {
-  asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
-}
 
 // ------------------------------------------------------------------ shared memory per warp
 __host__ __device__ inline size_t align16(size_t b) { return (b + 15) & ~static_cast<size_t>(15); }
