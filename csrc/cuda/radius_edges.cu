@@ -280,7 +280,8 @@ const RadiusOptions& radius_options() {
       else if (!s.empty() && s != "new")
         o.error = "ESWN_RADIUS_VARIANT must be 'new' or 'old', got '" + s + "'";
     }
-    if (const char* v = std::getenv("ESWN_RADIUS_MASK_BYTES")) {
+    const char* v = std::getenv("ESWN_RADIUS_MASK_BYTES");
+    if (v != nullptr && *v != '\0') {  // set but empty reads as unset, like the variant
       char* end = nullptr;
       const long long b = std::strtoll(v, &end, 10);
       if (end == v || *end != '\0' || b < 0)
