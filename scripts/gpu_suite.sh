@@ -102,18 +102,35 @@ run_large() {
   fi
 }
 
-# PARALLEL_TESTS=1: pytest runs beside the self-checks, memcheck and the large inputs (all
-# correctness checks, none timed), so that one device call holds them all
-pytest_pid=
-if has test && [ "${PARALLEL_TESTS:-0}" = 1 ]; then
-  ( status=0; run_pytest; echo $status > "$OUT/.pytest_status" ) & pytest_pid=$!
+run_quality() {  # not part of "all": about 5 minutes of its own
+  say "quality study, gpu config"
+  timeout ${QUALITY_TIMEOUT:-560} python -m benchmarks.quality --config gpu --out "$J/quality" \
+    > "$OUT/quality.log" 2>&1; rc=$?
+  tail -c 4000 "$OUT/quality.log" | tr '\r' '\n' | tail -30 | tee -a "$LOG"
+  echo "quality exit $rc" | tee -a "$LOG"
+  [ $rc -eq 0 ] || status=1
+}
+
+# run function $1 in the background; its exit status lands in $OUT/.$1_status
+bg() { ( status=0; "$1"; echo $status > "$OUT/.$1_status" ) & }
+# wait_bg PID NAME: wait for a background step and fold its status into ours
+wait_bg() {
+  [ -n "$1" ] || return 0
+  wait "$1"; [ "$(cat "$OUT/.run_$2_status" 2>/dev/null)" = 0 ] || status=1; rm -f "$OUT/.run_$2_status"
+}
+
+# PARALLEL_TESTS=1: pytest, and the quality study when asked for, run beside the self-checks,
+# memcheck and the large inputs (correctness checks, none timed), so that one device call
+# holds them all. Not for the timed steps (bench, tune).
+pytest_pid= quality_pid=
+if [ "${PARALLEL_TESTS:-0}" = 1 ]; then
+  has quality && { bg run_quality; quality_pid=$!; }
+  has test && { bg run_pytest; pytest_pid=$!; }
 elif has test; then run_pytest; fi
 has test && run_selfchecks
 has memcheck && run_memcheck
 has large && run_large
-if [ -n "$pytest_pid" ]; then
-  wait $pytest_pid; [ "$(cat "$OUT/.pytest_status" 2>/dev/null)" = 0 ] || status=1; rm -f "$OUT/.pytest_status"
-fi
+wait_bg "$pytest_pid" pytest
 
 if has bench; then
   say "bench: ops"
@@ -141,13 +158,8 @@ if has tune; then
   say "tune: fused layer launch configuration"
   timeout 240 python benchmarks/tune_fused.py --budget 200 2>&1 | tee -a "$LOG"
 fi
-if has quality; then  # not part of "all": a call of its own (about 10 minutes)
-  say "quality study, gpu config"
-  timeout ${QUALITY_TIMEOUT:-560} python -m benchmarks.quality --config gpu --out "$OUT/quality" \
-    > "$OUT/quality.log" 2>&1; rc=$?
-  tail -c 4000 "$OUT/quality.log" | tr '\r' '\n' | tail -30 | tee -a "$LOG"
-  [ $rc -eq 0 ] || status=1
-fi
+if has quality && [ -z "$quality_pid" ]; then run_quality; fi
+wait_bg "$quality_pid" quality
 if [ -n "$(ls -A "$J" 2>/dev/null)" ]; then tar czf "$OUT/json.tgz" -C "$J" . && rm -rf "$J"; fi
 say "done, status $status"
 exit $status

@@ -5,7 +5,8 @@
 // Forward variants of segment_max, linear_segment_max and segment_softmax: the environment
 // variable ESWN_SEG_VARIANT (read once, at the first call) selects "v1" (default: the kernels
 // of segment_max.cuh / linear_segment_max.cuh / segment_softmax.cuh) or "v2" (segment_v2.cuh,
-// unmeasured on a GPU; it covers float32 / float64 and moderate channel counts and falls back
+// launched from segment_v2.cu, its own translation unit so that the two compile in
+// parallel; unmeasured on a GPU; it covers float32 / float64 and moderate channel counts and falls back
 // to v1 elsewhere, see segment_v2.cuh). Any other value raises a ValueError at every call of
 // these ops. Backward kernels and segment_mean_gather have one variant. For tests,
 // ESWN_SEG_V2_ROWS_PER_WARP sets the positions per warp of v2 (its results do not depend on it).
@@ -22,7 +23,7 @@
 #include "segment_max.cuh"
 #include "segment_mean_gather.cuh"
 #include "segment_softmax.cuh"
-#include "segment_v2.cuh"
+#include "segment_v2_launch.h"
 
 namespace eswn_ops {
 namespace cuda {
@@ -63,16 +64,6 @@ SegInputs prepare_segments(const at::Tensor& x, const at::Tensor& ptr,
   return in;
 }
 
-// Pick the vector width for a (rows, C) layout: 16-byte vectors when C allows and every pointer
-// involved is 16-byte aligned.
-template <typename scalar_t>
-bool use_vec(int64_t C, std::initializer_list<const void*> ptrs) {
-  if (C % max_vec<scalar_t>() != 0) return false;
-  for (const void* p : ptrs)
-    if (p != nullptr && !aligned16(p)) return false;
-  return true;
-}
-
 // ------------------------------------------------------------------ variant selection (v1 / v2)
 enum class SegVariant { kV1, kV2 };
 
@@ -88,133 +79,7 @@ SegVariant seg_variant() {
   return SegVariant::kV1;
 }
 
-// Optional ESWN_SEG_V2_ROWS_PER_WARP (read once): the nominal positions per warp of the v2
-// kernels (rounded up to a multiple of 64, at most 65536); unset or 0: chosen from E and the
-// device. For tests: v2 results do not depend on it.
-int64_t v2_rows_per_warp() {
-  static const std::string raw = [] {
-    const char* e = std::getenv("ESWN_SEG_V2_ROWS_PER_WARP");
-    return std::string(e != nullptr ? e : "");
-  }();
-  if (raw.empty()) return 0;
-  int64_t v = -1;
-  size_t used = 0;
-  try {
-    v = std::stoll(raw, &used);
-  } catch (const std::exception&) {
-    v = -1;
-  }
-  TORCH_CHECK_VALUE(used == raw.size() && v >= 0,
-                    "ESWN_SEG_V2_ROWS_PER_WARP must be a non-negative integer, got \"", raw, "\"");
-  return v;
-}
-
-template <typename scalar_t>
-constexpr bool v2_dtype() {
-  return std::is_same<scalar_t, float>::value || std::is_same<scalar_t, double>::value;
-}
-
-// segment_max / segment_softmax v2: 2 <= C, rows of at most 128 bytes, at least one row.
-inline bool v2_rows_ok(int64_t E, int64_t C, size_t elem) {
-  return E > 0 && C >= 2 && C * static_cast<int64_t>(elem) <= 128;
-}
-
-template <typename K>
-void v2_set_smem(K kfn, size_t smem) {
-  if (smem > 48 * 1024)
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                        static_cast<int>(smem)));
-}
-
-template <typename scalar_t, typename ptr_t, typename perm_t>
-void segment_max_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t* qp, scalar_t* op,
-                           int64_t* ap, int64_t S, int64_t E, int64_t C, cudaStream_t stream) {
-  constexpr int VM = max_vec<scalar_t>();
-  const bool vec = use_vec<scalar_t>(C, {xp, op});
-  const int VEC = vec ? VM : 1;
-  const int Ci = static_cast<int>(C);
-  const int CS = (Ci + VEC - 1) / VEC * VEC;
-  const int G = lanes_for(C / VEC);
-  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
-  const size_t smem = v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
-  auto kfn = vec ? v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM>
-                 : v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
-  v2_set_smem(kfn, smem);
-  kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, pp, qp, op, ap, S, E, Ci, CS, G, g.T, g.nw);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-}
-
-template <typename scalar_t, typename ptr_t, typename perm_t>
-void segment_softmax_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t* qp,
-                               scalar_t* op, int64_t S, int64_t E, int64_t C, bool log,
-                               cudaStream_t stream) {
-  constexpr int VM = max_vec<scalar_t>();
-  const bool vec = use_vec<scalar_t>(C, {xp, op});
-  const int VEC = vec ? VM : 1;
-  const int Ci = static_cast<int>(C);
-  const int CS = (Ci + VEC - 1) / VEC * VEC;
-  const int G = lanes_for(C / VEC);
-  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
-  const size_t smem = v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
-  auto kfn = vec ? v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, VM>
-                 : v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
-  v2_set_smem(kfn, smem);
-  kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, pp, qp, op, S, E, Ci, CS, G, g.T, g.nw, log);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-}
-
-// linear_segment_max v2: float32 with Cin, Cmid <= 32, float64 with Cin, Cmid <= 16.
-template <typename scalar_t>
-bool linear_v2_ok(int64_t E, int64_t Cin, int64_t Cmid) {
-  const int64_t lim = sizeof(scalar_t) == 4 ? 32 : 16;
-  return E > 0 && Cin >= 1 && Cmid >= 1 && Cin <= lim && Cmid <= lim;
-}
-
-template <typename scalar_t, typename ptr_t, typename perm_t>
-void linear_segment_max_v2_launch(const scalar_t* xp, const scalar_t* wp, const scalar_t* bp,
-                                  const ptr_t* pp, const perm_t* qp, scalar_t* op, int64_t* ap,
-                                  int64_t S, int64_t E, int64_t Cin64, int64_t Cmid64,
-                                  cudaStream_t stream) {
-  constexpr int VM = max_vec<scalar_t>();
-  const int Cin = static_cast<int>(Cin64);
-  const int Cmid = static_cast<int>(Cmid64);
-  const bool vec = use_vec<scalar_t>(Cin, {xp});
-  const int CM = Cmid <= 16 ? 16 : 32;
-  // Row stride of the shared row buffer: holds a row of x and then its y (CM values); for
-  // 16-byte rows an odd number of 16-byte units, else an odd number of elements (conflict-free
-  // lane-per-row shared loads).
-  int CS;
-  if (vec) {
-    CS = std::max((Cin + VM - 1) / VM * VM, CM);
-    if (((static_cast<size_t>(CS) * sizeof(scalar_t)) / 16) % 2 == 0) CS += VM;
-  } else {
-    CS = std::max(Cin, CM) | 1;
-  }
-  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
-  const size_t smem = v2::linear_v2_weight_bytes<scalar_t>(Cin, CM) +
-                      v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
-  const size_t optin = at::cuda::getCurrentDeviceProperties()->sharedMemPerBlockOptin;
-  TORCH_CHECK(smem <= optin, "linear_segment_max (CUDA v2): ", smem,
-              " bytes of shared memory needed, ", optin, " available");
-  auto launch = [&](auto kfn) {
-    v2_set_smem(kfn, smem);
-    kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, wp, bp, pp, qp, op, ap, S, E, Cin, Cmid,
-                                                  CS, g.T, g.nw);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  };
-  if constexpr (sizeof(scalar_t) == 4) {
-    if (CM == 16) {
-      if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 16>);
-      else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 16>);
-    } else {
-      if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 32>);
-      else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 32>);
-    }
-  } else {
-    if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 16>);
-    else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 16>);
-  }
-}
+// v2_dtype, v2_rows_ok, linear_v2_ok and the v2 launchers: segment_v2_launch.h
 
 // ------------------------------------------------------------------ segment_max
 std::tuple<at::Tensor, at::Tensor> segment_max_cuda(const at::Tensor& x_in,

@@ -131,6 +131,16 @@ constexpr int max_vec() {
   return static_cast<int>(16 / sizeof(scalar_t));
 }
 
+// Pick the vector width for a (rows, C) layout: 16-byte vectors when C allows and every pointer
+// involved is 16-byte aligned.
+template <typename scalar_t>
+inline bool use_vec(int64_t C, std::initializer_list<const void*> ptrs) {
+  if (C % max_vec<scalar_t>() != 0) return false;
+  for (const void* p : ptrs)
+    if (p != nullptr && !aligned16(p)) return false;
+  return true;
+}
+
 // Lanes per row group: the smallest power of two >= nv, at most 32.
 inline int lanes_for(int64_t nv) {
   int g = 1;

@@ -1,0 +1,150 @@
+// The v2 segment kernels' host launchers (declared in segment_v2_launch.h): grid and shared
+// memory from E, C and the device; kernels in segment_v2.cuh. Kept apart from segment_ops.cu so
+// that the two translation units compile in parallel.
+#include <algorithm>
+#include <stdexcept>
+#include <string>
+
+#include "segment_v2.cuh"
+#include "segment_v2_launch.h"
+#include "utils.cuh"
+
+namespace eswn_ops {
+namespace cuda {
+namespace {
+
+// Optional ESWN_SEG_V2_ROWS_PER_WARP (read once): the nominal positions per warp of the v2
+// kernels (rounded up to a multiple of 64, at most 65536); unset or 0: chosen from E and the
+// device. For tests: v2 results do not depend on it.
+int64_t v2_rows_per_warp() {
+  static const std::string raw = [] {
+    const char* e = std::getenv("ESWN_SEG_V2_ROWS_PER_WARP");
+    return std::string(e != nullptr ? e : "");
+  }();
+  if (raw.empty()) return 0;
+  int64_t v = -1;
+  size_t used = 0;
+  try {
+    v = std::stoll(raw, &used);
+  } catch (const std::exception&) {
+    v = -1;
+  }
+  TORCH_CHECK_VALUE(used == raw.size() && v >= 0,
+                    "ESWN_SEG_V2_ROWS_PER_WARP must be a non-negative integer, got \"", raw, "\"");
+  return v;
+}
+
+template <typename K>
+void v2_set_smem(K kfn, size_t smem) {
+  if (smem > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                        static_cast<int>(smem)));
+}
+
+}  // namespace
+
+template <typename scalar_t, typename ptr_t, typename perm_t>
+void segment_max_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t* qp, scalar_t* op,
+                           int64_t* ap, int64_t S, int64_t E, int64_t C, cudaStream_t stream) {
+  constexpr int VM = max_vec<scalar_t>();
+  const bool vec = use_vec<scalar_t>(C, {xp, op});
+  const int VEC = vec ? VM : 1;
+  const int Ci = static_cast<int>(C);
+  const int CS = (Ci + VEC - 1) / VEC * VEC;
+  const int G = lanes_for(C / VEC);
+  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
+  const size_t smem = v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
+  auto kfn = vec ? v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM>
+                 : v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
+  v2_set_smem(kfn, smem);
+  kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, pp, qp, op, ap, S, E, Ci, CS, G, g.T, g.nw);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename scalar_t, typename ptr_t, typename perm_t>
+void segment_softmax_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t* qp,
+                               scalar_t* op, int64_t S, int64_t E, int64_t C, bool log,
+                               cudaStream_t stream) {
+  constexpr int VM = max_vec<scalar_t>();
+  const bool vec = use_vec<scalar_t>(C, {xp, op});
+  const int VEC = vec ? VM : 1;
+  const int Ci = static_cast<int>(C);
+  const int CS = (Ci + VEC - 1) / VEC * VEC;
+  const int G = lanes_for(C / VEC);
+  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
+  const size_t smem = v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
+  auto kfn = vec ? v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, VM>
+                 : v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
+  v2_set_smem(kfn, smem);
+  kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, pp, qp, op, S, E, Ci, CS, G, g.T, g.nw, log);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename scalar_t, typename ptr_t, typename perm_t>
+void linear_segment_max_v2_launch(const scalar_t* xp, const scalar_t* wp, const scalar_t* bp,
+                                  const ptr_t* pp, const perm_t* qp, scalar_t* op, int64_t* ap,
+                                  int64_t S, int64_t E, int64_t Cin64, int64_t Cmid64,
+                                  cudaStream_t stream) {
+  constexpr int VM = max_vec<scalar_t>();
+  const int Cin = static_cast<int>(Cin64);
+  const int Cmid = static_cast<int>(Cmid64);
+  const bool vec = use_vec<scalar_t>(Cin, {xp});
+  const int CM = Cmid <= 16 ? 16 : 32;
+  // Row stride of the shared row buffer: holds a row of x and then its y (CM values); for
+  // 16-byte rows an odd number of 16-byte units, else an odd number of elements (conflict-free
+  // lane-per-row shared loads).
+  int CS;
+  if (vec) {
+    CS = std::max((Cin + VM - 1) / VM * VM, CM);
+    if (((static_cast<size_t>(CS) * sizeof(scalar_t)) / 16) % 2 == 0) CS += VM;
+  } else {
+    CS = std::max(Cin, CM) | 1;
+  }
+  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
+  const size_t smem = v2::linear_v2_weight_bytes<scalar_t>(Cin, CM) +
+                      v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
+  const size_t optin = at::cuda::getCurrentDeviceProperties()->sharedMemPerBlockOptin;
+  TORCH_CHECK(smem <= optin, "linear_segment_max (CUDA v2): ", smem,
+              " bytes of shared memory needed, ", optin, " available");
+  auto launch = [&](auto kfn) {
+    v2_set_smem(kfn, smem);
+    kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, wp, bp, pp, qp, op, ap, S, E, Cin, Cmid,
+                                                  CS, g.T, g.nw);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if constexpr (sizeof(scalar_t) == 4) {
+    if (CM == 16) {
+      if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 16>);
+      else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 16>);
+    } else {
+      if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 32>);
+      else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 32>);
+    }
+  } else {
+    if (vec) launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM, 16>);
+    else launch(v2::linear_segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1, 16>);
+  }
+}
+
+#define INSTANTIATE(scalar_t, ptr_t, perm_t)                                                      \
+  template void segment_max_v2_launch<scalar_t, ptr_t, perm_t>(                                   \
+      const scalar_t*, const ptr_t*, const perm_t*, scalar_t*, int64_t*, int64_t, int64_t,         \
+      int64_t, cudaStream_t);                                                                      \
+  template void segment_softmax_v2_launch<scalar_t, ptr_t, perm_t>(                               \
+      const scalar_t*, const ptr_t*, const perm_t*, scalar_t*, int64_t, int64_t, int64_t, bool,    \
+      cudaStream_t);                                                                               \
+  template void linear_segment_max_v2_launch<scalar_t, ptr_t, perm_t>(                            \
+      const scalar_t*, const scalar_t*, const scalar_t*, const ptr_t*, const perm_t*, scalar_t*,   \
+      int64_t*, int64_t, int64_t, int64_t, int64_t, cudaStream_t);
+  INSTANTIATE(float, int32_t, int32_t)
+  INSTANTIATE(float, int32_t, int64_t)
+  INSTANTIATE(float, int64_t, int32_t)
+  INSTANTIATE(float, int64_t, int64_t)
+  INSTANTIATE(double, int32_t, int32_t)
+  INSTANTIATE(double, int32_t, int64_t)
+  INSTANTIATE(double, int64_t, int32_t)
+  INSTANTIATE(double, int64_t, int64_t)
+#undef INSTANTIATE
+
+}  // namespace cuda
+}  // namespace eswn_ops
