@@ -14,9 +14,10 @@
 namespace eswn_ops {
 namespace cuda {
 
-// Is candidate (vb, pb) better than (va, pa)?
-template <typename T>
-__device__ __forceinline__ bool arg_better(T vb, int64_t pb, T va, int64_t pa) {
+// Is candidate (vb, pb) better than (va, pa)? P: int64_t positions, or int lane / row indices
+// in the v2 kernels' shared-memory reductions.
+template <typename T, typename P>
+__device__ __forceinline__ bool arg_better(T vb, P pb, T va, P pa) {
   if (pb < 0) return false;
   if (pa < 0) return true;
   const bool na = is_nan(va);

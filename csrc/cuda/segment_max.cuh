@@ -17,74 +17,86 @@ namespace cuda {
 constexpr int kSegWarpsPerBlock = 8;
 constexpr int kSegUnroll = 4;
 
+// One segment [lo, hi) for the calling warp (lane = its lane): the loop body of
+// segment_max_kernel, also the v2 kernels' path for segments too long for a shared batch.
+template <typename scalar_t, typename perm_t, int VEC>
+__device__ __forceinline__ void segment_max_one(const scalar_t* __restrict__ x,
+                                                const perm_t* __restrict__ perm,
+                                                scalar_t* __restrict__ out,
+                                                int64_t* __restrict__ arg, int64_t s, int64_t lo,
+                                                int64_t hi, int64_t E, int64_t C, int G,
+                                                int lane) {
+  using acc = acc_t<scalar_t>;
+  constexpr int U = kSegUnroll;
+  const int64_t NV = C / VEC;
+  const int R = kWarpSize / G;
+  const int slot = lane / G;
+  const int cv0 = lane & (G - 1);
+  for (int64_t cvb = 0; cvb < NV; cvb += G) {
+    const int64_t cv = cvb + cv0;
+    const bool active = cv < NV;
+    acc best[VEC];
+    int64_t bpos[VEC];
+#pragma unroll
+    for (int v = 0; v < VEC; ++v) {
+      best[v] = acc(0);
+      bpos[v] = -1;
+    }
+    for (int64_t p0 = lo + slot; p0 < hi; p0 += static_cast<int64_t>(R) * U) {
+      int64_t rows[U];
+#pragma unroll
+      for (int u = 0; u < U; ++u) {
+        const int64_t p = p0 + static_cast<int64_t>(u) * R;
+        rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
+      }
+      Vec<scalar_t, VEC> vals[U];
+#pragma unroll
+      for (int u = 0; u < U; ++u) {
+        if (rows[u] >= 0) vals[u] = load_vec<scalar_t, VEC>(x + rows[u] * C + cv * VEC);
+      }
+#pragma unroll
+      for (int u = 0; u < U; ++u) {
+        if (rows[u] >= 0) {
+          const int64_t p = p0 + static_cast<int64_t>(u) * R;
+#pragma unroll
+          for (int v = 0; v < VEC; ++v) {
+            const acc val = static_cast<acc>(vals[u].v[v]);
+            if (arg_better(val, p, best[v], bpos[v])) {
+              best[v] = val;
+              bpos[v] = p;
+            }
+          }
+        }
+      }
+    }
+#pragma unroll
+    for (int v = 0; v < VEC; ++v) butterfly_argmax(best[v], bpos[v], G);
+    if (slot == 0 && active) {
+      Vec<scalar_t, VEC> o;
+      int64_t* a = arg + s * C + cv * VEC;
+#pragma unroll
+      for (int v = 0; v < VEC; ++v) {
+        const bool found = bpos[v] >= 0;
+        o.v[v] = found ? static_cast<scalar_t>(best[v]) : scalar_t(0);
+        a[v] = found ? row_of(perm, bpos[v], E) : int64_t{-1};
+      }
+      store_vec<scalar_t, VEC>(out + s * C + cv * VEC, o);
+    }
+  }
+}
+
 template <typename scalar_t, typename ptr_t, typename perm_t, int VEC>
 __global__ void __launch_bounds__(kSegWarpsPerBlock * 32)
     segment_max_kernel(const scalar_t* __restrict__ x, const ptr_t* __restrict__ ptr,
                        const perm_t* __restrict__ perm, scalar_t* __restrict__ out,
                        int64_t* __restrict__ arg, int64_t S, int64_t E, int64_t C, int G) {
-  using acc = acc_t<scalar_t>;
-  constexpr int U = kSegUnroll;
   const int lane = threadIdx.x & 31;
   const int64_t wpb = blockDim.x >> 5;
-  const int64_t NV = C / VEC;
-  const int R = kWarpSize / G;
-  const int slot = lane / G;
-  const int cv0 = lane & (G - 1);
   for (int64_t s = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); s < S;
        s += static_cast<int64_t>(gridDim.x) * wpb) {
     int64_t lo, hi;
     seg_bounds(ptr, s, E, lo, hi);
-    for (int64_t cvb = 0; cvb < NV; cvb += G) {
-      const int64_t cv = cvb + cv0;
-      const bool active = cv < NV;
-      acc best[VEC];
-      int64_t bpos[VEC];
-#pragma unroll
-      for (int v = 0; v < VEC; ++v) {
-        best[v] = acc(0);
-        bpos[v] = -1;
-      }
-      for (int64_t p0 = lo + slot; p0 < hi; p0 += static_cast<int64_t>(R) * U) {
-        int64_t rows[U];
-#pragma unroll
-        for (int u = 0; u < U; ++u) {
-          const int64_t p = p0 + static_cast<int64_t>(u) * R;
-          rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
-        }
-        Vec<scalar_t, VEC> vals[U];
-#pragma unroll
-        for (int u = 0; u < U; ++u) {
-          if (rows[u] >= 0) vals[u] = load_vec<scalar_t, VEC>(x + rows[u] * C + cv * VEC);
-        }
-#pragma unroll
-        for (int u = 0; u < U; ++u) {
-          if (rows[u] >= 0) {
-            const int64_t p = p0 + static_cast<int64_t>(u) * R;
-#pragma unroll
-            for (int v = 0; v < VEC; ++v) {
-              const acc val = static_cast<acc>(vals[u].v[v]);
-              if (arg_better(val, p, best[v], bpos[v])) {
-                best[v] = val;
-                bpos[v] = p;
-              }
-            }
-          }
-        }
-      }
-#pragma unroll
-      for (int v = 0; v < VEC; ++v) butterfly_argmax(best[v], bpos[v], G);
-      if (slot == 0 && active) {
-        Vec<scalar_t, VEC> o;
-        int64_t* a = arg + s * C + cv * VEC;
-#pragma unroll
-        for (int v = 0; v < VEC; ++v) {
-          const bool found = bpos[v] >= 0;
-          o.v[v] = found ? static_cast<scalar_t>(best[v]) : scalar_t(0);
-          a[v] = found ? row_of(perm, bpos[v], E) : int64_t{-1};
-        }
-        store_vec<scalar_t, VEC>(out + s * C + cv * VEC, o);
-      }
-    }
+    segment_max_one<scalar_t, perm_t, VEC>(x, perm, out, arg, s, lo, hi, E, C, G, lane);
   }
 }
 

@@ -43,21 +43,43 @@ void v2_set_smem(K kfn, size_t smem) {
 
 }  // namespace
 
+namespace {
+
+// Launch geometry of the row-wise v2 kernels (segment_max, segment_softmax): vector width,
+// shared row stride, lanes per row group, grid and shared memory.
+template <typename scalar_t, typename perm_t>
+struct RowPlan {
+  bool vec;
+  int C, CS, G;
+  v2::Grid g;
+  size_t smem;
+};
+
+template <typename scalar_t, typename perm_t>
+RowPlan<scalar_t, perm_t> row_plan(const scalar_t* xp, const scalar_t* op, int64_t E, int64_t C) {
+  RowPlan<scalar_t, perm_t> p;
+  p.vec = use_vec<scalar_t>(C, {xp, op});
+  const int VEC = p.vec ? max_vec<scalar_t>() : 1;
+  p.C = static_cast<int>(C);
+  p.CS = (p.C + VEC - 1) / VEC * VEC;
+  p.G = lanes_for(C / VEC);
+  p.g = v2::grid_for_rows(E, v2_rows_per_warp());
+  p.smem = v2::warp_smem_bytes<scalar_t, perm_t>(p.CS) * v2::kWarps;
+  return p;
+}
+
+}  // namespace
+
 template <typename scalar_t, typename ptr_t, typename perm_t>
 void segment_max_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t* qp, scalar_t* op,
                            int64_t* ap, int64_t S, int64_t E, int64_t C, cudaStream_t stream) {
   constexpr int VM = max_vec<scalar_t>();
-  const bool vec = use_vec<scalar_t>(C, {xp, op});
-  const int VEC = vec ? VM : 1;
-  const int Ci = static_cast<int>(C);
-  const int CS = (Ci + VEC - 1) / VEC * VEC;
-  const int G = lanes_for(C / VEC);
-  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
-  const size_t smem = v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
-  auto kfn = vec ? v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM>
-                 : v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
-  v2_set_smem(kfn, smem);
-  kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, pp, qp, op, ap, S, E, Ci, CS, G, g.T, g.nw);
+  const auto p = row_plan<scalar_t, perm_t>(xp, op, E, C);
+  auto kfn = p.vec ? v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM>
+                   : v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
+  v2_set_smem(kfn, p.smem);
+  kfn<<<p.g.blocks, v2::kThreads, p.smem, stream>>>(xp, pp, qp, op, ap, S, E, p.C, p.CS, p.G,
+                                                    p.g.T, p.g.nw);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -66,17 +88,12 @@ void segment_softmax_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t
                                scalar_t* op, int64_t S, int64_t E, int64_t C, bool log,
                                cudaStream_t stream) {
   constexpr int VM = max_vec<scalar_t>();
-  const bool vec = use_vec<scalar_t>(C, {xp, op});
-  const int VEC = vec ? VM : 1;
-  const int Ci = static_cast<int>(C);
-  const int CS = (Ci + VEC - 1) / VEC * VEC;
-  const int G = lanes_for(C / VEC);
-  const v2::Grid g = v2::grid_for_rows(E, v2_rows_per_warp());
-  const size_t smem = v2::warp_smem_bytes<scalar_t, perm_t>(CS) * v2::kWarps;
-  auto kfn = vec ? v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, VM>
-                 : v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
-  v2_set_smem(kfn, smem);
-  kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, pp, qp, op, S, E, Ci, CS, G, g.T, g.nw, log);
+  const auto p = row_plan<scalar_t, perm_t>(xp, op, E, C);
+  auto kfn = p.vec ? v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, VM>
+                   : v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
+  v2_set_smem(kfn, p.smem);
+  kfn<<<p.g.blocks, v2::kThreads, p.smem, stream>>>(xp, pp, qp, op, S, E, p.C, p.CS, p.G,
+                                                    p.g.T, p.g.nw, log);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 

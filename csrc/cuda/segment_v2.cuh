@@ -384,151 +384,30 @@ __device__ __forceinline__ void batch_argmax(const Batch& b, const int* offs, co
   }
 }
 
-// ------------------------------------------------------------------ long paths (v1 code)
-// v1's segment_max for one segment (segment_max_kernel's loop body).
-template <typename scalar_t, typename perm_t, int VEC>
-__device__ __forceinline__ void segment_max_long(const scalar_t* __restrict__ x,
-                                                 const perm_t* __restrict__ perm,
-                                                 scalar_t* __restrict__ out,
-                                                 int64_t* __restrict__ arg, int64_t s,
-                                                 int64_t lo, int64_t hi, int64_t E, int64_t C,
-                                                 int G, int lane) {
-  using acc = acc_t<scalar_t>;
-  constexpr int U = kSegUnroll;
-  const int64_t NV = C / VEC;
-  const int R = kWarpSize / G;
-  const int slot = lane / G;
-  const int cv0 = lane & (G - 1);
-  for (int64_t cvb = 0; cvb < NV; cvb += G) {
-    const int64_t cv = cvb + cv0;
-    const bool active = cv < NV;
-    acc best[VEC];
-    int64_t bpos[VEC];
-#pragma unroll
-    for (int v = 0; v < VEC; ++v) {
-      best[v] = acc(0);
-      bpos[v] = -1;
-    }
-    for (int64_t p0 = lo + slot; p0 < hi; p0 += static_cast<int64_t>(R) * U) {
-      int64_t rows[U];
-#pragma unroll
-      for (int u = 0; u < U; ++u) {
-        const int64_t p = p0 + static_cast<int64_t>(u) * R;
-        rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
-      }
-      Vec<scalar_t, VEC> vals[U];
-#pragma unroll
-      for (int u = 0; u < U; ++u) {
-        if (rows[u] >= 0) vals[u] = load_vec<scalar_t, VEC>(x + rows[u] * C + cv * VEC);
-      }
-#pragma unroll
-      for (int u = 0; u < U; ++u) {
-        if (rows[u] >= 0) {
-          const int64_t p = p0 + static_cast<int64_t>(u) * R;
-#pragma unroll
-          for (int v = 0; v < VEC; ++v) {
-            const acc val = static_cast<acc>(vals[u].v[v]);
-            if (arg_better(val, p, best[v], bpos[v])) {
-              best[v] = val;
-              bpos[v] = p;
-            }
-          }
-        }
-      }
-    }
-#pragma unroll
-    for (int v = 0; v < VEC; ++v) butterfly_argmax(best[v], bpos[v], G);
-    if (slot == 0 && active) {
-      int64_t* a = arg + s * C + cv * VEC;
-      scalar_t* o = out + s * C + cv * VEC;
-#pragma unroll
-      for (int v = 0; v < VEC; ++v) {
-        const bool found = bpos[v] >= 0;
-        o[v] = found ? static_cast<scalar_t>(best[v]) : scalar_t(0);
-        a[v] = found ? row_of(perm, bpos[v], E) : int64_t{-1};
-      }
-    }
-  }
+// The calling warp's part of a v2 kernel: its shared-memory region (warp-th of those after
+// base), its owned position range and first offsets chunk, then the pipeline.
+template <typename scalar_t, typename ptr_t, typename perm_t, typename Op>
+__device__ __forceinline__ void run_warp(Op& op, unsigned char* base, const ptr_t* ptr,
+                                         const perm_t* perm, int64_t S, int64_t E, int64_t T,
+                                         int64_t nw, int CS) {
+  const int lane = threadIdx.x & 31;
+  const int warp = threadIdx.x >> 5;
+  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarps + warp;
+  if (w >= nw) return;
+  const auto sm = carve<scalar_t, perm_t>(
+      base + static_cast<size_t>(warp) * warp_smem_bytes<scalar_t, perm_t>(CS), CS);
+  Cursor<ptr_t> cu;
+  cu.ptr = ptr;
+  cu.S = S;
+  cu.E = E;
+  warp_owned_range(ptr, S, E, T, w, nw, lane, cu.cur, cu.s_end);
+  cu.load(cu.cur, lane);
+  run_pipeline(op, cu, sm, perm, CS, lane);
 }
 
-// v1's segment_softmax for one segment, multi-pass form (pass 1 max, pass 2 sum, pass 3 write,
-// each reading x; same order of operations as v1 in both of v1's branches).
-template <typename scalar_t, typename perm_t, int VEC>
-__device__ __forceinline__ void segment_softmax_long(const scalar_t* __restrict__ x,
-                                                     const perm_t* __restrict__ perm,
-                                                     scalar_t* __restrict__ out, int64_t lo,
-                                                     int64_t hi, int64_t E, int64_t C, int G,
-                                                     bool log_mode, int lane) {
-  using acc = acc_t<scalar_t>;
-  constexpr int U = kSegUnroll;
-  if (hi == lo) return;
-  const int64_t NV = C / VEC;
-  const int R = kWarpSize / G;
-  const int slot = lane / G;
-  const int cv0 = lane & (G - 1);
-  const int64_t step = static_cast<int64_t>(R) * U;
-  for (int64_t cvb = 0; cvb < NV; cvb += G) {
-    const int64_t cv = cvb + cv0;
-    const bool active = cv < NV;
-    acc mx[VEC];
-#pragma unroll
-    for (int v = 0; v < VEC; ++v) mx[v] = -std::numeric_limits<acc>::infinity();
-    for (int64_t p0 = lo + slot; p0 < hi; p0 += step) {
-      int64_t rows[U];
-      Vec<scalar_t, VEC> vals[U];
-#pragma unroll
-      for (int u = 0; u < U; ++u) {
-        const int64_t p = p0 + static_cast<int64_t>(u) * R;
-        rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
-      }
-#pragma unroll
-      for (int u = 0; u < U; ++u)
-        if (rows[u] >= 0) vals[u] = load_vec<scalar_t, VEC>(x + rows[u] * C + cv * VEC);
-#pragma unroll
-      for (int u = 0; u < U; ++u)
-        if (rows[u] >= 0) {
-#pragma unroll
-          for (int v = 0; v < VEC; ++v) mx[v] = nan_max(mx[v], static_cast<acc>(vals[u].v[v]));
-        }
-    }
-    acc shift[VEC], den[VEC];
-#pragma unroll
-    for (int v = 0; v < VEC; ++v) {
-      const acc m = butterfly_max(mx[v], G);
-      shift[v] = dev_isfinite(m) ? m : acc(0);
-      den[v] = acc(0);
-    }
-    if (active) {
-      for (int64_t p = lo + slot; p < hi; p += R) {
-        const int64_t row = row_of(perm, p, E);
-        if (row < 0) continue;
-        const Vec<scalar_t, VEC> val = load_vec<scalar_t, VEC>(x + row * C + cv * VEC);
-#pragma unroll
-        for (int v = 0; v < VEC; ++v) den[v] += dev_exp(static_cast<acc>(val.v[v]) - shift[v]);
-      }
-    }
-    acc lden[VEC];
-#pragma unroll
-    for (int v = 0; v < VEC; ++v) {
-      den[v] = butterfly_sum(den[v], G);
-      lden[v] = dev_log(den[v]);
-    }
-    if (active) {
-      for (int64_t p = lo + slot; p < hi; p += R) {
-        const int64_t row = row_of(perm, p, E);
-        if (row < 0) continue;
-        const Vec<scalar_t, VEC> val = load_vec<scalar_t, VEC>(x + row * C + cv * VEC);
-        Vec<scalar_t, VEC> o;
-#pragma unroll
-        for (int v = 0; v < VEC; ++v) {
-          const acc sh = static_cast<acc>(val.v[v]) - shift[v];
-          o.v[v] = static_cast<scalar_t>(log_mode ? sh - lden[v] : dev_exp(sh) / den[v]);
-        }
-        store_vec<scalar_t, VEC>(out + row * C + cv * VEC, o);
-      }
-    }
-  }
-}
+// ------------------------------------------------------------------ long paths
+// Segments too long for one shared batch take v1's per-segment loops (segment_max_one,
+// segment_softmax_one) with the whole warp.
 
 // ------------------------------------------------------------------ segment_max v2
 template <typename scalar_t, typename perm_t, int VEC>
@@ -548,7 +427,7 @@ struct MaxOp {
     batch_argmax(b, offs, pb, xb, CS, C, all_valid, perm, E, out, arg, lane);
   }
   __device__ void special(int64_t s, int64_t lo, int64_t hi, int lane) const {
-    segment_max_long<scalar_t, perm_t, VEC>(x, perm, out, arg, s, lo, hi, E, C, G, lane);
+    segment_max_one<scalar_t, perm_t, VEC>(x, perm, out, arg, s, lo, hi, E, C, G, lane);
   }
 };
 
@@ -566,20 +445,8 @@ __global__ void __launch_bounds__(kThreads, seg_min_blocks<scalar_t>())
                           int64_t* __restrict__ arg, int64_t S, int64_t E, int C, int CS, int G,
                           int64_t T, int64_t nw) {
   extern __shared__ __align__(16) unsigned char smem_raw[];
-  const int lane = threadIdx.x & 31;
-  const int warp = threadIdx.x >> 5;
-  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarps + warp;
-  if (w >= nw) return;
-  const auto sm = carve<scalar_t, perm_t>(
-      smem_raw + static_cast<size_t>(warp) * warp_smem_bytes<scalar_t, perm_t>(CS), CS);
-  Cursor<ptr_t> cu;
-  cu.ptr = ptr;
-  cu.S = S;
-  cu.E = E;
-  warp_owned_range(ptr, S, E, T, w, nw, lane, cu.cur, cu.s_end);
-  cu.load(cu.cur, lane);
   MaxOp<scalar_t, perm_t, VEC> op{x, perm, out, arg, E, C, CS, G};
-  run_pipeline(op, cu, sm, perm, CS, lane);
+  run_warp<scalar_t>(op, smem_raw, ptr, perm, S, E, T, nw, CS);
 }
 
 // ------------------------------------------------------------------ segment_softmax v2
@@ -662,7 +529,7 @@ struct SoftmaxOp {
   }
   __device__ void special(int64_t s, int64_t lo, int64_t hi, int lane) const {
     (void)s;
-    segment_softmax_long<scalar_t, perm_t, VEC>(x, perm, out, lo, hi, E, C, G, log_mode, lane);
+    segment_softmax_one<scalar_t, perm_t, VEC>(x, perm, out, lo, hi, E, C, G, log_mode, lane);
   }
 };
 
@@ -673,39 +540,11 @@ __global__ void __launch_bounds__(kThreads, seg_min_blocks<scalar_t>())
                               int64_t S, int64_t E, int C, int CS, int G, int64_t T, int64_t nw,
                               bool log_mode) {
   extern __shared__ __align__(16) unsigned char smem_raw[];
-  const int lane = threadIdx.x & 31;
-  const int warp = threadIdx.x >> 5;
-  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarps + warp;
-  if (w >= nw) return;
-  const auto sm = carve<scalar_t, perm_t>(
-      smem_raw + static_cast<size_t>(warp) * warp_smem_bytes<scalar_t, perm_t>(CS), CS);
-  Cursor<ptr_t> cu;
-  cu.ptr = ptr;
-  cu.S = S;
-  cu.E = E;
-  warp_owned_range(ptr, S, E, T, w, nw, lane, cu.cur, cu.s_end);
-  cu.load(cu.cur, lane);
   SoftmaxOp<scalar_t, perm_t, VEC> op{x, perm, out, E, C, CS, G, log_mode};
-  run_pipeline(op, cu, sm, perm, CS, lane);
+  run_warp<scalar_t>(op, smem_raw, ptr, perm, S, E, T, nw, CS);
 }
 
 // ------------------------------------------------------------------ linear_segment_max v2
-// arg_better with small int positions (lane indices, -1 = none).
-template <typename T>
-__device__ __forceinline__ bool arg_better_i(T vb, int pb, T va, int pa) {
-  if (pb < 0) return false;
-  if (pa < 0) return true;
-  const bool na = is_nan(va);
-  const bool nb = is_nan(vb);
-  if (na || nb) {
-    if (na && nb) return pb < pa;
-    return nb;
-  }
-  if (vb > va) return true;
-  if (vb < va) return false;
-  return pb < pa;
-}
-
 template <int N>
 struct Log2 {
   static constexpr int value = 1 + Log2<N / 2>::value;
@@ -730,7 +569,7 @@ struct ReduceScatter {
       int kp = up ? p[j + HALF] : p[j];
       const T rv = __shfl_xor_sync(kFullMask, sv, OFF);
       const int rp = __shfl_xor_sync(kFullMask, sp, OFF);
-      if (arg_better_i(rv, rp, kv, kp)) {
+      if (arg_better(rv, rp, kv, kp)) {
         kv = rv;
         kp = rp;
       }
@@ -748,7 +587,7 @@ struct ReduceScatter<T, CM, 0, OFF> {
     for (int off = OFF; off >= 1; off >>= 1) {
       const T rv = __shfl_xor_sync(kFullMask, v[0], off);
       const int rp = __shfl_xor_sync(kFullMask, p[0], off);
-      if (arg_better_i(rv, rp, v[0], p[0])) {
+      if (arg_better(rv, rp, v[0], p[0])) {
         v[0] = rv;
         p[0] = rp;
       }
@@ -945,22 +784,9 @@ __global__ void __launch_bounds__(kThreads, (linear_min_blocks<scalar_t, CM>()))
   for (int c = threadIdx.x; c < CM; c += blockDim.x)
     bsh[c] = c < Cmid ? static_cast<acc>(bias[c]) : acc(0);
   __syncthreads();
-  const int lane = threadIdx.x & 31;
-  const int warp = threadIdx.x >> 5;
-  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarps + warp;
-  if (w >= nw) return;
-  const auto sm = carve<scalar_t, perm_t>(
-      smem_raw + linear_v2_weight_bytes<scalar_t>(Cin, CM) +
-          static_cast<size_t>(warp) * warp_smem_bytes<scalar_t, perm_t>(CS),
-      CS);
-  Cursor<ptr_t> cu;
-  cu.ptr = ptr;
-  cu.S = S;
-  cu.E = E;
-  warp_owned_range(ptr, S, E, T, w, nw, lane, cu.cur, cu.s_end);
-  cu.load(cu.cur, lane);
   LinearOp<scalar_t, perm_t, VEC, CM> op{x, perm, wT, bsh, out, arg, E, Cin, Cmid, CS};
-  run_pipeline(op, cu, sm, perm, CS, lane);
+  run_warp<scalar_t>(op, smem_raw + linear_v2_weight_bytes<scalar_t>(Cin, CM), ptr, perm, S, E,
+                     T, nw, CS);
 }
 
 // ------------------------------------------------------------------ host helpers
