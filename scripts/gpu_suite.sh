@@ -104,6 +104,8 @@ run_large() {
 
 run_quality() {  # not part of "all": about 5 minutes of its own
   say "quality study, gpu config"
+  # a run cut by its limit keeps its finished jobs in jobs.jsonl (packed into json.tgz):
+  # `python -m benchmarks.quality --config gpu --out DIR --report-only` reports them anywhere
   timeout ${QUALITY_TIMEOUT:-560} python -m benchmarks.quality --config gpu --out "$J/quality" \
     > "$OUT/quality.log" 2>&1; rc=$?
   tail -c 4000 "$OUT/quality.log" | tr '\r' '\n' | tail -30 | tee -a "$LOG"

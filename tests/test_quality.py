@@ -179,3 +179,41 @@ def test_eswn_training_negatives_stay_inside_their_pair():
     assert len(s) == 3 + 2 * 6 * 3
     assert torch.equal(s[:3], gs) and torch.equal(d[:3], gd)
     assert torch.equal(s[3:] // 6, d[3:] // 7)  # same pair
+
+
+def test_cli_resume_and_report_only(tmp_path, monkeypatch):
+    """Every finished job lands in jobs.jsonl: --resume reruns only the missing ones, and
+    --report-only reports a cut run without training."""
+    import json as _json
+    from benchmarks.quality import run as qrun
+    args = ["--config", "tiny", "--seeds", "1", "--workers", "1", "--quiet", "--no-sweeps",
+            "--out", str(tmp_path), "--methods", "dual_softmax,eswn"]
+    first = qrun.main(args)
+    lines = (tmp_path / "jobs.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+    # cut the run: keep the first finished job, and a line broken off mid-write
+    (tmp_path / "jobs.jsonl").write_text(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])
+    kept = _json.loads(lines[0])["result"]["job"]["method"]
+    ran = []
+    real = qrun.run_job
+
+    def spy(job, *a, **k):
+        ran.append(job["method"])
+        return real(job, *a, **k)
+
+    monkeypatch.setattr(qrun, "run_job", spy)
+    part = qrun.main(args + ["--report-only"])
+    assert ran == []
+    assert part["jobs"] == {"planned": 2, "reported": 1, "reused": 1}
+    assert list(part["aggregate"]["main"]) == [kept]
+    assert (tmp_path / "results.md").read_text().startswith("**Partial report: 1 of 2")
+    again = qrun.main(args + ["--resume"])
+    assert ran == [m for m in ("dual_softmax", "eswn") if m != kept]
+    assert again["jobs"] == {"planned": 2, "reported": 2, "reused": 1}
+    # the reused job's figures are the stored ones, bit for bit
+    assert (again["aggregate"]["main"][kept] == first["aggregate"]["main"][kept])
+    # another configuration (here: other seeds) reuses nothing
+    with pytest.raises(SystemExit):
+        qrun.main(["--config", "tiny", "--seeds", "2", "--workers", "1", "--quiet",
+                   "--no-sweeps", "--out", str(tmp_path), "--methods", "dual_softmax,eswn",
+                   "--report-only"])

@@ -1,9 +1,14 @@
 """Command-line entry point: ``python -m benchmarks.quality [--config cpu|gpu|tiny]
-[--seeds 3] [--out DIR] [--workers 2] [--no-sweeps]``.
+[--seeds 3] [--out DIR] [--workers 2] [--no-sweeps] [--resume | --report-only]``.
 
 Generates the synthetic data once, runs every (matcher, seed) job and the ESWN
 hyper-parameter sweep (r, L, D_s) in a small process pool (one thread per worker), then
 writes results.json, results.md and PNG plots under --out and prints the tables.
+
+Each finished job is appended to --out/jobs.jsonl at once, so a run cut short (a device call's
+time limit, say) keeps what it finished: ``--resume`` runs only the jobs missing there (same
+config, seeds and sweep), ``--report-only`` writes the tables and plots from the jobs there
+without training anything (the tables then say how many runs each figure has).
 """
 from __future__ import annotations
 
@@ -68,8 +73,11 @@ def make_jobs(cfg: TrainConfig, seeds: int, methods=METHODS, sweeps: bool = True
     return sorted(jobs, key=lambda j: j["method"] != "eswn")
 
 
-def run_all(cfg: TrainConfig, jobs: List[Dict], data, workers: int, quiet: bool = False):
+def run_all(cfg: TrainConfig, jobs: List[Dict], data, workers: int, quiet: bool = False,
+            on_result=None):
+    """Runs jobs; on_result(result) is called in this process as each one finishes."""
     from tqdm import tqdm
+    on_result = on_result or (lambda r: None)
     total = cfg.steps * len(jobs)
     bar = tqdm(total=total, desc="train steps", unit="step", disable=quiet, file=sys.stdout,
                mininterval=2.0)
@@ -81,12 +89,13 @@ def run_all(cfg: TrainConfig, jobs: List[Dict], data, workers: int, quiet: bool 
         _init_worker(data, cfg, _Q())
         for j in jobs:
             results.append(_worker(j))
+            on_result(results[-1])
             bar.set_postfix_str(f"jobs {len(results)}/{len(jobs)}")
     else:
         ctx = mp.get_context("spawn")
         q = ctx.Queue()
         with ctx.Pool(workers, initializer=_init_worker, initargs=(data, cfg, q)) as pool:
-            pend = [pool.apply_async(_worker, (j,)) for j in jobs]
+            pend = [pool.apply_async(_worker, (j,), callback=on_result) for j in jobs]
             while True:
                 try:
                     bar.update(q.get(timeout=0.5))
@@ -101,6 +110,56 @@ def run_all(cfg: TrainConfig, jobs: List[Dict], data, workers: int, quiet: bool 
                 bar.update(q.get())
     bar.close()
     return results
+
+
+# --------------------------------------------------------------------------- checkpoint
+JOBS_FILE = "jobs.jsonl"
+
+
+def _job_key(job: Dict) -> str:
+    return json.dumps(_jsonable(job), sort_keys=True)
+
+
+def _run_tag(cfg: TrainConfig, seeds: int) -> str:
+    """What a stored job must match to be reused: the config and the seed count, but not where
+    it ran (device, threads), so that jobs a GPU run finished can be reported on a CPU."""
+    c = _jsonable(cfg)
+    for k in ("device", "threads"):
+        c.pop(k, None)
+    return json.dumps({"config": c, "seeds": seeds}, sort_keys=True)
+
+
+def load_jobs(path: str, tag: str) -> Dict[str, Dict]:
+    """Finished jobs of jobs.jsonl recorded under this tag, by job key (later lines win; a
+    line cut off mid-write, as by a kill, is skipped)."""
+    done: Dict[str, Dict] = {}
+    if not os.path.exists(path):
+        return done
+    with open(path) as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if rec.get("tag") == tag:
+                done[_job_key(rec["result"]["job"])] = rec["result"]
+    return done
+
+
+class JobLog:
+    """Appends each finished job to jobs.jsonl, flushed at once."""
+
+    def __init__(self, path: str, tag: str, fresh: bool):
+        self.path, self.tag = path, tag
+        if fresh and os.path.exists(path):
+            os.remove(path)
+
+    def __call__(self, result: Dict) -> None:
+        line = json.dumps({"tag": self.tag, "result": _jsonable(result)})
+        with open(self.path, "a") as f:
+            f.write(line + "\n")
+            f.flush()
+            os.fsync(f.fileno())
 
 
 # --------------------------------------------------------------------------- aggregation
@@ -301,6 +360,11 @@ def main(argv=None) -> Dict:
     ap.add_argument("--no-sweeps", action="store_true")
     ap.add_argument("--steps", type=int, default=None, help="override the training steps")
     ap.add_argument("--quiet", action="store_true")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true",
+                      help="reuse the finished jobs of OUT/jobs.jsonl, run the rest")
+    mode.add_argument("--report-only", action="store_true",
+                      help="tables and plots from OUT/jobs.jsonl alone, no training")
     args = ap.parse_args(argv)
     cfg = CONFIGS[args.config]()
     if args.steps is not None:
@@ -326,14 +390,32 @@ def main(argv=None) -> Dict:
               f"{len(data['lomatch'])} low-overlap pairs in {time.time() - t0:.1f}s; mean "
               f"overlap high {np.mean(ov['match']):.2f}, low {np.mean(ov['lomatch']):.2f}")
     jobs = make_jobs(cfg, args.seeds, methods, not args.no_sweeps)
-    results = run_all(cfg, jobs, data, workers, args.quiet)
+    jobs_path = os.path.join(args.out, JOBS_FILE)
+    tag = _run_tag(cfg, args.seeds)
+    done = load_jobs(jobs_path, tag) if (args.resume or args.report_only) else {}
+    kept = [done[_job_key(j)] for j in jobs if _job_key(j) in done]
+    todo = [] if args.report_only else [j for j in jobs if _job_key(j) not in done]
+    if args.report_only and not kept:
+        ap.error(f"--report-only: no finished job of this configuration in {jobs_path}")
+    if not args.quiet and (args.resume or args.report_only):
+        print(f"{jobs_path}: {len(kept)} of {len(jobs)} jobs finished earlier; "
+              f"running {len(todo)}")
+    log = JobLog(jobs_path, tag, fresh=not (args.resume or args.report_only))
+    results = kept + (run_all(cfg, todo, data, workers, args.quiet, on_result=log) if todo else [])
     wall = time.time() - t0
     agg = aggregate(results, cfg)
     md = markdown(agg, cfg, args.seeds, wall)
+    if len(results) < len(jobs):
+        missing = sorted({f"{j['method']} seed {j['seed']}" + (f" {j['param']}={j['value']}"
+                                                                if j["group"] == "sweep" else "")
+                          for j in jobs if _job_key(j) not in {_job_key(r["job"]) for r in results}})
+        md = (f"**Partial report: {len(results)} of {len(jobs)} jobs finished** (missing: "
+              + "; ".join(missing) + "). Means and spreads are over the runs present.\n\n" + md)
     with open(os.path.join(args.out, "results.md"), "w") as f:
         f.write(md)
     files = plots(agg, results, cfg, args.out)
     payload = {"config": cfg, "seeds": args.seeds, "workers": workers, "wall_s": wall,
+               "jobs": {"planned": len(jobs), "reported": len(results), "reused": len(kept)},
                "overlap": {s: {"mean": float(np.mean(v)), "min": float(np.min(v)),
                                "max": float(np.max(v))} for s, v in ov.items()},
                "aggregate": agg, "runs": results, "plots": files}
