@@ -20,22 +20,21 @@ sys.path.insert(0, os.getcwd())
 import eswn_ops  # noqa
 OPS = torch.ops.eswn_ops
 out_path, mode = sys.argv[1], sys.argv[2]
-dev = torch.device("cuda")
+# ESWN_SEG_V2_CHECK_SMALL=1: CPU tensors at small sizes, a test of this script itself (CI)
+small = os.environ.get("ESWN_SEG_V2_CHECK_SMALL") == "1"
+dev = torch.device("cpu" if small else "cuda")
 
-def graph(E, deg, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    na = E // deg
-    src = torch.arange(na).repeat_interleave(deg)
-    dst = torch.randint(0, na, (E,), generator=g)
-    row_ptr = torch.arange(na + 1) * deg
-    col_perm = torch.sort(dst, stable=True).indices
-    col_ptr = torch.zeros(na + 1, dtype=torch.long)
-    col_ptr[1:] = torch.bincount(dst, minlength=na).cumsum(0)
-    return row_ptr.to(dev), col_perm.to(dev), col_ptr.to(dev)
+from benchmarks.ops_gpu import graph as _bench_graph
+
+def graph(E, deg):
+    """The benchmark's graph: row_ptr (grouped by A-node), col_perm and col_ptr (by B-node)."""
+    _, _, row_ptr, col_perm, col_ptr, _ = _bench_graph(E, deg, dev)
+    return row_ptr, col_perm, col_ptr
 
 def layouts():
     g = torch.Generator().manual_seed(1)
-    for E, deg in ((262144, 32), (1 << 20, 32), (100003, 7)):
+    sizes = ((4096, 32), (1001, 7)) if small else ((262144, 32), (1 << 20, 32), (100002, 7))
+    for E, deg in sizes:  # E a multiple of deg
         rp, cp, cptr = graph(E, deg)
         yield f"E{E}_src", E, rp, None
         yield f"E{E}_perm", E, cptr, cp
@@ -47,7 +46,8 @@ def layouts():
     E = int(ptr[-1]); perm = torch.randperm(E, generator=g)
     yield "skewed_src", E, ptr.to(dev), None
     yield "skewed_perm", E, ptr.to(dev), perm.to(dev)
-    yield "one_segment", 300001, torch.tensor([0, 300001], device=dev), None
+    n1 = 30001 if small else 300001
+    yield "one_segment", n1, torch.tensor([0, n1], device=dev), None
 
 res = {}
 if mode == "check":
@@ -69,7 +69,7 @@ if mode == "check":
             res[f"linear/{name}/{Cin}x{Cmid}"] = (o.cpu(), a.cpu())
     torch.save(res, out_path)
 else:
-    E, deg, C = 4194304, 32, 16
+    E, deg, C = (4096 if small else 4194304), 32, 16
     rp, cp, cptr = graph(E, deg)
     x = torch.randn(E, C, device=dev)
     w = torch.randn(C, C, device=dev); b = torch.randn(C, device=dev)
@@ -121,6 +121,8 @@ def main():
         if not ok:
             print(f"FAIL {key}: v2 != v1"); bad += 1
     print(f"{len(out['v1'])} cases compared, {bad} failures")
+    if os.environ.get("ESWN_SEG_V2_CHECK_SMALL") == "1":  # CPU: nothing to time
+        sys.exit(1 if bad else 0)
     for k in ("v1", "v2"):
         p = os.path.join(d, k + ".json")
         child(runs[k], "time", p)

@@ -1,0 +1,17 @@
+"""The GPU suite's own check scripts, run here on CPU tensors at small sizes, so that a broken
+script is found in CI rather than in a device call (see docs/gpu_suite.md)."""
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_seg_v2_check_script_runs_on_cpu():
+    # On CPU ESWN_SEG_VARIANT selects nothing, so the script must find every case equal; what
+    # this checks is its layouts (valid ptr / perm for every E and degree) and its comparison.
+    env = dict(os.environ, ESWN_SEG_V2_CHECK_SMALL="1")
+    r = subprocess.run([sys.executable, os.path.join("tests", "cuda_seg_v2_check.py")], cwd=ROOT,
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "cases compared, 0 failures" in r.stdout
