@@ -133,6 +133,8 @@ has test && run_selfchecks
 has memcheck && run_memcheck
 has large && run_large
 wait_bg "$pytest_pid" pytest
+# the timed steps get the card to themselves
+if has bench || has tune; then wait_bg "$quality_pid" quality; quality_pid=; fi
 
 if has bench; then
   say "bench: ops"
