@@ -162,7 +162,7 @@ if has tune; then
   say "tune: fused layer launch configuration"
   timeout 240 python benchmarks/tune_fused.py --budget 200 2>&1 | tee -a "$LOG"
 fi
-if has quality && [ -z "$quality_pid" ]; then run_quality; fi
+if has quality && [ "${PARALLEL_TESTS:-0}" != 1 ]; then run_quality; fi
 wait_bg "$quality_pid" quality
 if [ -n "$(ls -A "$J" 2>/dev/null)" ]; then tar czf "$OUT/json.tgz" -C "$J" . && rm -rf "$J"; fi
 say "done, status $status"
