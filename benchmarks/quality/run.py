@@ -394,7 +394,8 @@ def main(argv=None) -> Dict:
     tag = _run_tag(cfg, args.seeds)
     done = load_jobs(jobs_path, tag) if (args.resume or args.report_only) else {}
     kept = [done[_job_key(j)] for j in jobs if _job_key(j) in done]
-    todo = [] if args.report_only else [j for j in jobs if _job_key(j) not in done]
+    unfinished = [j for j in jobs if _job_key(j) not in done]
+    todo = [] if args.report_only else unfinished
     if args.report_only and not kept:
         ap.error(f"--report-only: no finished job of this configuration in {jobs_path}")
     if not args.quiet and (args.resume or args.report_only):
@@ -405,10 +406,10 @@ def main(argv=None) -> Dict:
     wall = time.time() - t0
     agg = aggregate(results, cfg)
     md = markdown(agg, cfg, args.seeds, wall)
-    if len(results) < len(jobs):
+    if len(results) < len(jobs):  # --report-only: the unfinished jobs never ran
         missing = sorted({f"{j['method']} seed {j['seed']}" + (f" {j['param']}={j['value']}"
                                                                 if j["group"] == "sweep" else "")
-                          for j in jobs if _job_key(j) not in {_job_key(r["job"]) for r in results}})
+                          for j in unfinished})
         md = (f"**Partial report: {len(results)} of {len(jobs)} jobs finished** (missing: "
               + "; ".join(missing) + "). Means and spreads are over the runs present.\n\n" + md)
     with open(os.path.join(args.out, "results.md"), "w") as f:
