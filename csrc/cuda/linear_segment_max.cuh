@@ -3,12 +3,12 @@
 // Forward: one warp per segment. The block keeps weight^T (Cin x CmidP, CmidP = Cmid rounded up
 // to 16, zero padded) and bias in shared memory. The warp walks its segment in tiles of 32 rows:
 // the tile (32 rows x KC = 32 input columns at a time) is gathered row by row (coalesced) into
-// the warp's shared-memory buffer (row stride KC + 1, conflict free), then lane i computes the 16 outputs
-// y[c] = bias[c] + sum_k x[row_i, k] * w[c, k] (fp32 / fp64 accumulation, ascending k) for its
-// row, reading w^T with uniform (broadcast) 16-byte shared loads. It keeps a running (max,
-// position) per channel; the 32 lanes are then merged by a reduce-scatter butterfly (16 -> 8 ->
-// 4 -> 2 -> 1 channels per lane, arg_better total order), after which the even lanes hold one
-// channel each and write out/arg coalesced. Cmid > 16 loops over chunks of 16 channels
+// the warp's shared-memory buffer (row stride KC + 1, conflict free), then lane i computes the 16
+// outputs y[c] = bias[c] + sum_k x[row_i, k] * w[c, k] (fp32 / fp64 accumulation, ascending k)
+// for its row, reading w^T with uniform (broadcast) 16-byte shared loads. It keeps a running
+// (max, position) per channel; the 32 lanes are then merged by a reduce-scatter butterfly (16 ->
+// 8 -> 4 -> 2 -> 1 channels per lane, arg_better total order), after which the even lanes hold
+// one channel each and write out/arg coalesced. Cmid > 16 loops over chunks of 16 channels
 // (re-gathering the tile). (E, Cmid) is never materialised; x is read once when Cmid <= 16.
 //
 // Backward:
@@ -73,7 +73,6 @@ __global__ void __launch_bounds__(256)
   acc* tiles = bsh + CmidP;
   const int lane = threadIdx.x & 31;
   const int warp = threadIdx.x >> 5;
-  const int wpb = blockDim.x >> 5;
   acc* tile = tiles + static_cast<int64_t>(warp) * 32 * kLinTileStride;
 
   for (int64_t i = threadIdx.x; i < static_cast<int64_t>(Cin) * CmidP; i += blockDim.x) {
@@ -85,8 +84,7 @@ __global__ void __launch_bounds__(256)
     bsh[c] = c < Cmid ? static_cast<acc>(bias[c]) : acc(0);
   __syncthreads();
 
-  for (int64_t s = static_cast<int64_t>(blockIdx.x) * wpb + warp; s < S;
-       s += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t s = warp_first(); s < S; s += warp_step()) {
     int64_t lo, hi;
     seg_bounds(ptr, s, E, lo, hi);
     for (int c0 = 0; c0 < Cmid; c0 += kLinCh) {
@@ -188,9 +186,7 @@ __global__ void linear_segment_max_backward_x_kernel(const scalar_t* __restrict_
                                                      int64_t E, int Cin, int Cmid) {
   using acc = acc_t<scalar_t>;
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
-  for (int64_t s = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); s < S;
-       s += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t s = warp_first(); s < S; s += warp_step()) {
     const int64_t* a = arg + s * Cmid;
     const scalar_t* g = grad_out + s * Cmid;
     for (int c = 0; c < Cmid; ++c) {

@@ -193,7 +193,8 @@ void radius_impl(const at::Tensor& xa, const at::Tensor& xb, const std::vector<i
   at::Tensor sqa, sqb;
   // Screen error bounds (see radius_edges.cuh): TF32 operand rounding + fp32 accumulation.
   const float eps_tc =
-      static_cast<float>(1.5 * std::ldexp(1.0, -10) + static_cast<double>(D + 8) * std::ldexp(1.0, -23));
+      static_cast<float>(1.5 * std::ldexp(1.0, -10) +
+                         static_cast<double>(D + 8) * std::ldexp(1.0, -23));
   const float eps_acc = static_cast<float>(static_cast<double>(D + 8) * std::ldexp(1.0, -23));
   const bool vec4 = (D % 4 == 0) && aligned16(xa.data_ptr()) && aligned16(xb.data_ptr());
 
@@ -280,16 +281,11 @@ const RadiusOptions& radius_options() {
       else if (!s.empty() && s != "new")
         o.error = "ESWN_RADIUS_VARIANT must be 'new' or 'old', got '" + s + "'";
     }
-    const char* v = std::getenv("ESWN_RADIUS_MASK_BYTES");
-    if (v != nullptr && *v != '\0') {  // set but empty reads as unset, like the variant
-      char* end = nullptr;
-      const long long b = std::strtoll(v, &end, 10);
-      if (end == v || *end != '\0' || b < 0)
-        o.error = std::string("ESWN_RADIUS_MASK_BYTES must be a byte count >= 0, got '") + v +
-                  "'";
-      else
-        o.mask_bytes = static_cast<int64_t>(b);
-    }
+    const EnvCount mask = env_count("ESWN_RADIUS_MASK_BYTES");  // empty reads as unset
+    if (!mask.ok)
+      o.error = "ESWN_RADIUS_MASK_BYTES must be a byte count >= 0, got '" + mask.text + "'";
+    else if (mask.set)
+      o.mask_bytes = mask.value;
     return o;
   }();
   return opts;

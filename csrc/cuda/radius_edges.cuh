@@ -240,9 +240,7 @@ template <typename T>
 __global__ void nonfinite_flag_kernel(const T* __restrict__ x, int64_t n,
                                       int64_t* __restrict__ flag) {
   bool bad = false;
-  const int64_t stride = static_cast<int64_t>(gridDim.x) * blockDim.x;
-  for (int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; i < n;
-       i += stride) {
+  for (int64_t i = thread_first(); i < n; i += thread_step()) {
     const acc_t<T> v = static_cast<acc_t<T>>(x[i]);
     if (!dev_isfinite(v)) bad = true;
   }
@@ -253,9 +251,7 @@ __global__ void nonfinite_flag_kernel(const T* __restrict__ x, int64_t n,
 __global__ void sqnorm_kernel(const float* __restrict__ x, int64_t N, int64_t D,
                               float* __restrict__ out) {
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
-  for (int64_t n = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); n < N;
-       n += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t n = warp_first(); n < N; n += warp_step()) {
     float acc = 0.f;
     for (int64_t d = lane; d < D; d += 32) acc = fmaf(x[n * D + d], x[n * D + d], acc);
     acc = butterfly_sum(acc, 1);
@@ -438,9 +434,7 @@ __global__ void radius_scan_kernel(const T* __restrict__ xa, const T* __restrict
                                    int64_t* __restrict__ src, int64_t* __restrict__ dst,
                                    T* __restrict__ dist) {
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
-  for (int64_t n = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); n < NA;
-       n += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t n = warp_first(); n < NA; n += warp_step()) {
     const int64_t b = find_bucket(meta.pa, meta.B, n);
     const int64_t b0 = meta.pb[b];
     const int64_t b1 = meta.pb[b + 1];
@@ -472,9 +466,7 @@ __global__ void radius_row_kernel(const int* __restrict__ slot_counts,
                                   int* __restrict__ slot_prefix, RadiusMeta meta, int64_t NA,
                                   int64_t k, int64_t* __restrict__ hits,
                                   int64_t* __restrict__ kept) {
-  const int64_t stride = static_cast<int64_t>(gridDim.x) * blockDim.x;
-  for (int64_t n = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; n < NA;
-       n += stride) {
+  for (int64_t n = thread_first(); n < NA; n += thread_step()) {
     const int64_t b = find_bucket(meta.pa, meta.B, n);
     const int64_t tcn = meta.tc[b];
     const int64_t base = meta.slot[b] + (n - meta.pa[b]) * tcn;
@@ -601,9 +593,7 @@ __global__ void radius_backward_xa_kernel(const scalar_t* __restrict__ g,
                                           int64_t E, int64_t D) {
   using acc = acc_t<scalar_t>;
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
-  for (int64_t n = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); n < NA;
-       n += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t n = warp_first(); n < NA; n += warp_step()) {
     const int64_t lo = lower_bound_i64(src, E, n);
     const int64_t hi = lower_bound_i64(src, E, n + 1);
     for (int64_t d0 = 0; d0 < D; d0 += 32) {
@@ -634,9 +624,7 @@ __global__ void radius_backward_xb_kernel(const scalar_t* __restrict__ g,
                                           int64_t E, int64_t D) {
   using acc = acc_t<scalar_t>;
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
-  for (int64_t m = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); m < NB;
-       m += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t m = warp_first(); m < NB; m += warp_step()) {
     const int64_t lo = lower_bound_i64(sorted_dst, E, m);
     const int64_t hi = lower_bound_i64(sorted_dst, E, m + 1);
     for (int64_t d0 = 0; d0 < D; d0 += 32) {

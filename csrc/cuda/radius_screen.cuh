@@ -124,10 +124,8 @@ __device__ __forceinline__ float lane_d2(const float* __restrict__ a, const floa
 __global__ void sqnorm_flag_kernel(const float* __restrict__ x, int64_t N, int64_t D,
                                    float* __restrict__ out, int64_t* __restrict__ flag) {
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
   bool bad = false;
-  for (int64_t n = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); n < N;
-       n += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t n = warp_first(); n < N; n += warp_step()) {
     float acc = 0.f;
     for (int64_t d = lane; d < D; d += 32) {
       const float v = x[n * D + d];
@@ -453,9 +451,7 @@ __global__ void radius_row_inplace_kernel(int* __restrict__ slot_cp, RadiusMeta 
                                           int64_t k, int64_t* __restrict__ hits,
                                           int64_t* __restrict__ kept) {
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
-  for (int64_t n = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); n < NA;
-       n += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t n = warp_first(); n < NA; n += warp_step()) {
     const int64_t b = find_bucket(meta.pa, meta.B, n);
     const int64_t tcn = meta.tc[b];
     int* row = slot_cp + meta.slot[b] + (n - meta.pa[b]) * tcn;

@@ -91,9 +91,7 @@ __global__ void __launch_bounds__(kSegWarpsPerBlock * 32)
                        const perm_t* __restrict__ perm, scalar_t* __restrict__ out,
                        int64_t* __restrict__ arg, int64_t S, int64_t E, int64_t C, int G) {
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
-  for (int64_t s = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); s < S;
-       s += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t s = warp_first(); s < S; s += warp_step()) {
     int64_t lo, hi;
     seg_bounds(ptr, s, E, lo, hi);
     segment_max_one<scalar_t, perm_t, VEC>(x, perm, out, arg, s, lo, hi, E, C, G, lane);
@@ -107,9 +105,7 @@ __global__ void segment_max_backward_kernel(const scalar_t* __restrict__ grad_ou
                                             const int64_t* __restrict__ arg,
                                             scalar_t* __restrict__ grad_x, int64_t total,
                                             int64_t C, int64_t num_rows) {
-  const int64_t stride = static_cast<int64_t>(gridDim.x) * blockDim.x;
-  for (int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; i < total;
-       i += stride) {
+  for (int64_t i = thread_first(); i < total; i += thread_step()) {
     const int64_t a = arg[i];
     if (a >= 0 && a < num_rows) {
       const int64_t c = i % C;

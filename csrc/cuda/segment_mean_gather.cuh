@@ -20,13 +20,11 @@ __global__ void __launch_bounds__(kSegWarpsPerBlock * 32)
   using acc = acc_t<scalar_t>;
   constexpr int U = kSegUnroll;
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
   const int64_t NV = C / VEC;
   const int R = kWarpSize / G;
   const int slot = lane / G;
   const int cv0 = lane & (G - 1);
-  for (int64_t s = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); s < S;
-       s += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t s = warp_first(); s < S; s += warp_step()) {
     int64_t lo, hi;
     seg_bounds(ptr, s, E, lo, hi);
     const int64_t cnt = hi - lo;

@@ -2,19 +2,18 @@
 // (+backward), segment_mean_gather, segment_softmax(+backward). Kernels live in the per-op
 // headers; this file holds the host wrappers and the registration. No host synchronisation.
 //
-// Forward variants of segment_max, linear_segment_max and segment_softmax: the environment
-// variable ESWN_SEG_VARIANT (read once, at the first call) selects "v1" (default: the kernels
-// of segment_max.cuh / linear_segment_max.cuh / segment_softmax.cuh) or "v2" (segment_v2.cuh,
-// launched from segment_v2.cu, its own translation unit so that the two compile in
-// parallel; unmeasured on a GPU; it covers float32 / float64 and moderate channel counts and falls back
-// to v1 elsewhere, see segment_v2.cuh). Any other value raises a ValueError at every call of
-// these ops. Backward kernels and segment_mean_gather have one variant. For tests,
-// ESWN_SEG_V2_ROWS_PER_WARP sets the positions per warp of v2 (its results do not depend on it).
+// Forward variants of segment_max, linear_segment_max and segment_softmax: the environment variable
+// ESWN_SEG_VARIANT (read once, at the first call) selects "v1" (default: the kernels of
+// segment_max.cuh / linear_segment_max.cuh / segment_softmax.cuh) or "v2" (segment_v2.cuh, launched
+// from segment_v2.cu, its own translation unit so that the two compile in parallel; unmeasured on a
+// GPU; it covers float32 / float64 and moderate channel counts and falls back to v1 elsewhere, see
+// segment_v2.cuh). Any other value raises a ValueError at every call of these ops. Backward kernels
+// and segment_mean_gather have one variant. For tests, ESWN_SEG_V2_ROWS_PER_WARP sets the positions
+// per warp of v2 (its results do not depend on it).
 #include <torch/library.h>
 
 #include <algorithm>
 #include <cstdlib>
-#include <stdexcept>
 #include <string>
 
 #include "eswn_ops/checks.h"
@@ -108,7 +107,8 @@ std::tuple<at::Tensor, at::Tensor> segment_max_cuda(const at::Tensor& x_in,
         }
       }
       if (use_vec<scalar_t>(in.C, {xp, out.data_ptr()})) {
-        segment_max_kernel<scalar_t, ptr_t, perm_t, VM><<<grid, kSegWarpsPerBlock * 32, 0, stream>>>(
+        segment_max_kernel<scalar_t, ptr_t, perm_t, VM>
+            <<<grid, kSegWarpsPerBlock * 32, 0, stream>>>(
             xp, in.ptr.data_ptr<ptr_t>(), perm_ptr<perm_t>(in.perm_p()),
             out.data_ptr<scalar_t>(), arg.data_ptr<int64_t>(), in.S, in.E, in.C,
             lanes_for(in.C / VM));

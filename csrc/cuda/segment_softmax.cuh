@@ -122,9 +122,7 @@ __global__ void __launch_bounds__(kSegWarpsPerBlock * 32)
                            const perm_t* __restrict__ perm, scalar_t* __restrict__ out,
                            int64_t S, int64_t E, int64_t C, int G, bool log_mode) {
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
-  for (int64_t s = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); s < S;
-       s += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t s = warp_first(); s < S; s += warp_step()) {
     int64_t lo, hi;
     seg_bounds(ptr, s, E, lo, hi);
     segment_softmax_one<scalar_t, perm_t, VEC>(x, perm, out, lo, hi, E, C, G, log_mode, lane);
@@ -142,14 +140,12 @@ __global__ void __launch_bounds__(kSegWarpsPerBlock * 32)
   using acc = acc_t<scalar_t>;
   constexpr int U = kSegUnroll;
   const int lane = threadIdx.x & 31;
-  const int64_t wpb = blockDim.x >> 5;
   const int64_t NV = C / VEC;
   const int R = kWarpSize / G;
   const int slot = lane / G;
   const int cv0 = lane & (G - 1);
   const int64_t step = static_cast<int64_t>(R) * U;
-  for (int64_t s = static_cast<int64_t>(blockIdx.x) * wpb + (threadIdx.x >> 5); s < S;
-       s += static_cast<int64_t>(gridDim.x) * wpb) {
+  for (int64_t s = warp_first(); s < S; s += warp_step()) {
     int64_t lo, hi;
     seg_bounds(ptr, s, E, lo, hi);
     if (hi == lo) continue;

@@ -2,8 +2,6 @@
 // memory from E, C and the device; kernels in segment_v2.cuh. Kept apart from segment_ops.cu so
 // that the two translation units compile in parallel.
 #include <algorithm>
-#include <stdexcept>
-#include <string>
 
 #include "segment_v2.cuh"
 #include "segment_v2_launch.h"
@@ -17,21 +15,10 @@ namespace {
 // kernels (rounded up to a multiple of 64, at most 65536); unset or 0: chosen from E and the
 // device. For tests: v2 results do not depend on it.
 int64_t v2_rows_per_warp() {
-  static const std::string raw = [] {
-    const char* e = std::getenv("ESWN_SEG_V2_ROWS_PER_WARP");
-    return std::string(e != nullptr ? e : "");
-  }();
-  if (raw.empty()) return 0;
-  int64_t v = -1;
-  size_t used = 0;
-  try {
-    v = std::stoll(raw, &used);
-  } catch (const std::exception&) {
-    v = -1;
-  }
-  TORCH_CHECK_VALUE(used == raw.size() && v >= 0,
-                    "ESWN_SEG_V2_ROWS_PER_WARP must be a non-negative integer, got \"", raw, "\"");
-  return v;
+  static const EnvCount env = env_count("ESWN_SEG_V2_ROWS_PER_WARP");
+  TORCH_CHECK_VALUE(env.ok, "ESWN_SEG_V2_ROWS_PER_WARP must be a non-negative integer, got \"",
+                    env.text, "\"");
+  return env.value;
 }
 
 template <typename K>

@@ -252,6 +252,54 @@ __device__ __forceinline__ bool perm_row_ok(const perm_t* pb, int r, int64_t E) 
   return v >= 0 && v < E;
 }
 
+// The calling lane's share of the (row, chunk) pairs of batch b, NQ chunks per row (NQ <= 32),
+// 32 pairs per step in the order i * NQ + q (coalesced in global and shared memory); each step
+// moves the lane by 32 / NQ rows and 32 % NQ chunks, so the loop has no division.
+// f(i, q, row): batch row i, chunk q, source row (b.b0 + i, or its perm entry from pb; -1 when
+// that entry is out of range).
+template <typename perm_t, typename F>
+__device__ __forceinline__ void for_each_row_chunk(const Batch& b, int NQ,
+                                                   const perm_t* __restrict__ perm,
+                                                   const perm_t* pb, int64_t E, int lane,
+                                                   F&& f) {
+  const int total = b.n * NQ;
+  const int di = 32 / NQ, dq = 32 - di * NQ;
+  int i = lane / NQ, q = lane - (lane / NQ) * NQ;
+  for (int t = lane; t < total; t += 32) {
+    int64_t row = b.b0 + i;
+    if (perm != nullptr) {
+      const int64_t r = static_cast<int64_t>(pb[i]);
+      row = (r >= 0 && r < E) ? r : int64_t{-1};
+    }
+    f(i, q, row);
+    i += di;
+    q += dq;
+    if (q >= NQ) {
+      q -= NQ;
+      ++i;
+    }
+  }
+}
+
+// The calling lane's share of the (segment, channel) pairs of a batch of k segments, C <= 32
+// channels, the same walk: f(j, c) for segment b.s0 + j, channel c.
+template <typename F>
+__device__ __forceinline__ void for_each_pair(int k, int C, int lane, F&& f) {
+  const int pairs = k * C;
+  const int dj = 32 / C, dc = 32 - dj * C;
+  int j = lane / C;
+  int c = lane - j * C;
+  for (int q = lane; q < pairs; q += 32) {
+    f(j, c);
+    j += dj;
+    c += dc;
+    if (c >= C) {
+      c -= C;
+      ++j;
+    }
+  }
+}
+
 // Copies the rows of batch b (row length L elements, VEC elements per chunk, L % VEC == 0,
 // L / VEC <= 32) into xb (row stride CS). Returns (warp-uniform) whether every row is valid.
 template <typename scalar_t, typename perm_t, int VEC>
@@ -261,28 +309,13 @@ __device__ __forceinline__ bool issue_rows(bool valid, const Batch& b,
                                            int64_t E, int L, int CS, scalar_t* xb, int lane) {
   bool bad = false;
   if (valid) {
-    const int NQ = L / VEC;
-    const int total = b.n * NQ;
-    const int di = 32 / NQ, dq = 32 - di * NQ;
-    int i = lane / NQ, q = lane - (lane / NQ) * NQ;
-    for (int t = lane; t < total; t += 32) {
-      int64_t row = b.b0 + i;
-      if (perm != nullptr) {
-        const int64_t r = static_cast<int64_t>(pb[i]);
-        row = (r >= 0 && r < E) ? r : int64_t{-1};
-      }
+    for_each_row_chunk(b, L / VEC, perm, pb, E, lane, [&](int i, int q, int64_t row) {
       if (row >= 0)
         cp_async<static_cast<int>(VEC * sizeof(scalar_t))>(xb + i * CS + q * VEC,
                                                             x + row * L + q * VEC);
       else
         bad = true;
-      i += di;
-      q += dq;
-      if (q >= NQ) {
-        q -= NQ;
-        ++i;
-      }
-    }
+    });
   }
   cp_async_commit();
   return !__any_sync(kFullMask, bad);
@@ -340,11 +373,7 @@ __device__ __forceinline__ void batch_argmax(const Batch& b, const int* offs, co
                                              const perm_t* __restrict__ perm, int64_t E,
                                              scalar_t* __restrict__ out,
                                              int64_t* __restrict__ arg, int lane) {
-  const int pairs = b.k * C;
-  const int dj = 32 / C, dc = 32 - dj * C;
-  int j = lane / C;
-  int c = lane - j * C;
-  for (int q = lane; q < pairs; q += 32) {
+  for_each_pair(b.k, C, lane, [&](int j, int c) {
     const int ra = offs[j], rb = offs[j + 1];
     scalar_t best = scalar_t(0);
     int br = -1;
@@ -375,13 +404,7 @@ __device__ __forceinline__ void batch_argmax(const Batch& b, const int* offs, co
     out[o] = br >= 0 ? best : scalar_t(0);
     arg[o] = br < 0 ? int64_t{-1}
                     : (perm != nullptr ? static_cast<int64_t>(pb[br]) : b.b0 + br);
-    j += dj;
-    c += dc;
-    if (c >= C) {
-      c -= C;
-      ++j;
-    }
-  }
+  });
 }
 
 // The calling warp's part of a v2 kernel: its shared-memory region (warp-th of those after
@@ -465,11 +488,7 @@ struct SoftmaxOp {
   __device__ void compute(const Batch& b, const int* offs, const perm_t* pb, scalar_t* xb,
                           bool all_valid, int lane) const {
     using acc = acc_t<scalar_t>;
-    const int pairs = b.k * C;
-    const int dj = 32 / C, dc = 32 - dj * C;
-    int j = lane / C;
-    int c = lane - j * C;
-    for (int q = lane; q < pairs; q += 32) {
+    for_each_pair(b.k, C, lane, [&](int j, int c) {
       const int ra = offs[j], rb = offs[j + 1];
       acc m = -std::numeric_limits<acc>::infinity();
 #pragma unroll 4
@@ -497,35 +516,14 @@ struct SoftmaxOp {
           if (all_valid || perm_row_ok(pb, r, E))
             xb[r * CS + c] = static_cast<scalar_t>(static_cast<acc>(xb[r * CS + c]) / den);
       }
-      j += dj;
-      c += dc;
-      if (c >= C) {
-        c -= C;
-        ++j;
-      }
-    }
+    });
     __syncwarp();
-    // store the batch rows (coalesced chunks, the layout of issue_rows)
-    const int NQ = C / VEC;
-    const int total = b.n * NQ;
-    const int di = 32 / NQ, dq = 32 - di * NQ;
-    int i = lane / NQ, qq = lane - (lane / NQ) * NQ;
-    for (int t = lane; t < total; t += 32) {
-      int64_t row = b.b0 + i;
-      if (perm != nullptr) {
-        const int64_t r = static_cast<int64_t>(pb[i]);
-        row = (r >= 0 && r < E) ? r : int64_t{-1};
-      }
+    // store the batch rows (coalesced chunks, the walk of issue_rows)
+    for_each_row_chunk(b, C / VEC, perm, pb, E, lane, [&](int i, int q, int64_t row) {
       if (row >= 0)
-        store_vec<scalar_t, VEC>(out + row * C + qq * VEC,
-                                 load_vec<scalar_t, VEC>(xb + i * CS + qq * VEC));
-      i += di;
-      qq += dq;
-      if (qq >= NQ) {
-        qq -= NQ;
-        ++i;
-      }
-    }
+        store_vec<scalar_t, VEC>(out + row * C + q * VEC,
+                                 load_vec<scalar_t, VEC>(xb + i * CS + q * VEC));
+    });
   }
   __device__ void special(int64_t s, int64_t lo, int64_t hi, int lane) const {
     (void)s;

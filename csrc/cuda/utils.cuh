@@ -12,6 +12,8 @@
 
 #include <cuda_runtime.h>
 #include <cstdint>
+#include <cstdlib>
+#include <string>
 #include <type_traits>
 
 namespace eswn_ops {
@@ -53,6 +55,29 @@ inline unsigned grid_for(int64_t work, int64_t per_block, int64_t cap = (int64_t
   return static_cast<unsigned>(g);
 }
 
+// An environment setting read as a non-negative decimal integer. `set` is false when the
+// variable is unset or empty (the caller keeps its default); `ok` is false when it is set to
+// anything else than such a number, and `text` keeps what was there for the caller's message.
+struct EnvCount {
+  bool set = false;
+  bool ok = true;
+  int64_t value = 0;
+  std::string text;
+};
+
+inline EnvCount env_count(const char* name) {
+  EnvCount r;
+  const char* v = std::getenv(name);
+  if (v == nullptr || *v == '\0') return r;
+  r.set = true;
+  r.text = v;
+  char* end = nullptr;
+  const long long n = std::strtoll(v, &end, 10);
+  r.ok = end != v && *end == '\0' && n >= 0;
+  if (r.ok) r.value = static_cast<int64_t>(n);
+  return r;
+}
+
 inline bool aligned16(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 15u) == 0; }
 
 inline void check_cuda_tensor(const at::Tensor& t, const char* name) {
@@ -60,6 +85,21 @@ inline void check_cuda_tensor(const at::Tensor& t, const char* name) {
 }
 
 // ---- device helpers --------------------------------------------------------------------
+
+// Grid-stride loops, one thread per item: for (i = thread_first(); i < n; i += thread_step()),
+// or one warp per item: for (i = warp_first(); i < n; i += warp_step()).
+__device__ __forceinline__ int64_t thread_first() {
+  return static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
+}
+__device__ __forceinline__ int64_t thread_step() {
+  return static_cast<int64_t>(gridDim.x) * blockDim.x;
+}
+__device__ __forceinline__ int64_t warp_first() {
+  return static_cast<int64_t>(blockIdx.x) * (blockDim.x >> 5) + (threadIdx.x >> 5);
+}
+__device__ __forceinline__ int64_t warp_step() {
+  return static_cast<int64_t>(gridDim.x) * (blockDim.x >> 5);
+}
 
 // Segment s = positions [lo, hi), clamped into [0, E] whatever ptr holds.
 template <typename ptr_t>
@@ -164,9 +204,7 @@ __global__ void zero_uncovered_rows_kernel(scalar_t* __restrict__ out,
   const int64_t n_head = first;
   const int64_t n_tail = E - last;
   const int64_t total = (n_head + n_tail) * C;
-  const int64_t stride = static_cast<int64_t>(gridDim.x) * blockDim.x;
-  for (int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; i < total;
-       i += stride) {
+  for (int64_t i = thread_first(); i < total; i += thread_step()) {
     const int64_t q = i / C;
     const int64_t c = i - q * C;
     const int64_t p = q < n_head ? q : last + (q - n_head);
