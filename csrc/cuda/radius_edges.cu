@@ -104,6 +104,9 @@ MetaPlan plan_meta(const std::vector<int64_t>& pa, const std::vector<int64_t>& p
     m_slot[b + 1] = m_slot[b] + na * tc;
   }
   TORCH_CHECK(m_blk[B] < (int64_t{1} << 31), "radius_edges: too many tiles");
+  // The screens count a row's hits, and their within-row prefix, in int32.
+  TORCH_CHECK_VALUE(P.max_nb < (int64_t{1} << 31), "radius_edges: a batch item of xb has ",
+                    P.max_nb, " rows; at most 2^31 - 1 per item are supported");
   return P;
 }
 
@@ -212,8 +215,7 @@ void radius_impl(const at::Tensor& xa, const at::Tensor& xb, const std::vector<i
       }
       if (total_blocks > 0) {
         auto kfn = vec4 ? radius_tc_kernel<false, true> : radius_tc_kernel<false, false>;
-        C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                            static_cast<int>(kRadiusTcSmem)));
+        allow_dynamic_smem(kfn, kRadiusTcSmem);
         kfn<<<static_cast<unsigned>(total_blocks), 256, kRadiusTcSmem, stream>>>(
             xa.data_ptr<float>(), xb.data_ptr<float>(), sqa.data_ptr<float>(),
             sqb.data_ptr<float>(), M, D, r2, eps_tc, eps_acc, slot_counts.data_ptr<int>(),
@@ -239,8 +241,7 @@ void radius_impl(const at::Tensor& xa, const at::Tensor& xb, const std::vector<i
   if constexpr (kTc) {
     if (total_blocks > 0) {
       auto kfn = vec4 ? radius_tc_kernel<true, true> : radius_tc_kernel<true, false>;
-      C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                          static_cast<int>(kRadiusTcSmem)));
+      allow_dynamic_smem(kfn, kRadiusTcSmem);
       kfn<<<static_cast<unsigned>(total_blocks), 256, kRadiusTcSmem, stream>>>(
           xa.data_ptr<float>(), xb.data_ptr<float>(), sqa.data_ptr<float>(),
           sqb.data_ptr<float>(), M, D, r2, eps_tc, eps_acc, nullptr,
@@ -378,12 +379,7 @@ void radius_screen_float(const at::Tensor& xa, const at::Tensor& xb,
   at::Tensor incl;
   uint32_t* mask_p = reinterpret_cast<uint32_t*>(mask.data_ptr<int>());
 
-  auto set_attrs = [](auto kfn) {
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                        static_cast<int>(kScreenSmem)));
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributePreferredSharedMemoryCarveout,
-                                        static_cast<int>(cudaSharedmemCarveoutMaxShared)));
-  };
+  auto set_attrs = [](auto kfn) { allow_dynamic_smem(kfn, kScreenSmem, /*max_carveout=*/true); };
 
   if (NA > 0) {
     if (total_blocks > 0) {

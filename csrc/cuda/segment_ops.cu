@@ -203,9 +203,7 @@ std::tuple<at::Tensor, at::Tensor> linear_segment_max_cuda(
         }
       }
       auto kfn = linear_segment_max_kernel<scalar_t, ptr_t, perm_t>;
-      if (smem > 48 * 1024)
-        C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                            static_cast<int>(smem)));
+      allow_dynamic_smem(kfn, smem);
       kfn<<<grid_for(in.S, wpb), static_cast<unsigned>(wpb * 32), smem, stream>>>(
           in.E > 0 ? in.x.data_ptr<scalar_t>() : nullptr, weight.data_ptr<scalar_t>(),
           bias.data_ptr<scalar_t>(), in.ptr.data_ptr<ptr_t>(), perm_ptr<perm_t>(in.perm_p()),

@@ -21,13 +21,6 @@ int64_t v2_rows_per_warp() {
   return env.value;
 }
 
-template <typename K>
-void v2_set_smem(K kfn, size_t smem) {
-  if (smem > 48 * 1024)
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                        static_cast<int>(smem)));
-}
-
 }  // namespace
 
 namespace {
@@ -64,7 +57,7 @@ void segment_max_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t* qp
   const auto p = row_plan<scalar_t, perm_t>(xp, op, E, C);
   auto kfn = p.vec ? v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, VM>
                    : v2::segment_max_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
-  v2_set_smem(kfn, p.smem);
+  allow_dynamic_smem(kfn, p.smem);
   kfn<<<p.g.blocks, v2::kThreads, p.smem, stream>>>(xp, pp, qp, op, ap, S, E, p.C, p.CS, p.G,
                                                     p.g.T, p.g.nw);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -78,7 +71,7 @@ void segment_softmax_v2_launch(const scalar_t* xp, const ptr_t* pp, const perm_t
   const auto p = row_plan<scalar_t, perm_t>(xp, op, E, C);
   auto kfn = p.vec ? v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, VM>
                    : v2::segment_softmax_v2_kernel<scalar_t, ptr_t, perm_t, 1>;
-  v2_set_smem(kfn, p.smem);
+  allow_dynamic_smem(kfn, p.smem);
   kfn<<<p.g.blocks, v2::kThreads, p.smem, stream>>>(xp, pp, qp, op, S, E, p.C, p.CS, p.G,
                                                     p.g.T, p.g.nw, log);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -111,7 +104,7 @@ void linear_segment_max_v2_launch(const scalar_t* xp, const scalar_t* wp, const 
   TORCH_CHECK(smem <= optin, "linear_segment_max (CUDA v2): ", smem,
               " bytes of shared memory needed, ", optin, " available");
   auto launch = [&](auto kfn) {
-    v2_set_smem(kfn, smem);
+    allow_dynamic_smem(kfn, smem);
     kfn<<<g.blocks, v2::kThreads, smem, stream>>>(xp, wp, bp, pp, qp, op, ap, S, E, Cin, Cmid,
                                                   CS, g.T, g.nw);
     C10_CUDA_KERNEL_LAUNCH_CHECK();

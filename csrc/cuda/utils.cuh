@@ -13,8 +13,11 @@
 #include <cuda_runtime.h>
 #include <cstdint>
 #include <cstdlib>
+#include <map>
+#include <mutex>
 #include <string>
 #include <type_traits>
+#include <utility>
 
 namespace eswn_ops {
 namespace cuda {
@@ -79,6 +82,35 @@ inline EnvCount env_count(const char* name) {
 }
 
 inline bool aligned16(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 15u) == 0; }
+
+// Lets kernel kfn use `bytes` of dynamic shared memory on the current device (above the 48 KB
+// default a kernel must opt in), and with max_carveout asks for the largest shared-memory
+// carveout. cudaFuncSetAttribute is a driver call on the host path of every launch, so each
+// (kernel, device) is set once, and again only for a larger size.
+template <typename K>
+inline void allow_dynamic_smem(K kfn, size_t bytes, bool max_carveout = false) {
+  if (bytes <= 48 * 1024 && !max_carveout) return;
+  struct Set {
+    size_t bytes = 48 * 1024;
+    bool carveout = false;
+  };
+  static std::mutex mu;
+  static std::map<std::pair<const void*, int>, Set> done;
+  int dev = 0;
+  C10_CUDA_CHECK(cudaGetDevice(&dev));
+  std::lock_guard<std::mutex> lock(mu);
+  Set& d = done[{reinterpret_cast<const void*>(kfn), dev}];
+  if (bytes > d.bytes) {
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                        static_cast<int>(bytes)));
+    d.bytes = bytes;
+  }
+  if (max_carveout && !d.carveout) {
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kfn, cudaFuncAttributePreferredSharedMemoryCarveout,
+                                        static_cast<int>(cudaSharedmemCarveoutMaxShared)));
+    d.carveout = true;
+  }
+}
 
 inline void check_cuda_tensor(const at::Tensor& t, const char* name) {
   TORCH_CHECK_VALUE(t.is_cuda(), name, " must be a CUDA tensor, got ", t.device());
