@@ -282,17 +282,12 @@ std::tuple<at::Tensor, at::Tensor> linear_segment_max_cpu(
   check_same_device(x_in, "x", bias_in, "bias");
   TORCH_CHECK_VALUE(bias_in.size(0) == weight_in.size(0), "bias must have shape (Cmid,) with ",
                     "Cmid == weight.size(0) (", weight_in.size(0), "), got ", bias_in.sizes());
-  check_segments(x_in, ptr_in, perm_in);
-
-  const at::Tensor x = x_in.contiguous();
-  const at::Tensor ptr = ptr_in.contiguous();
-  c10::optional<at::Tensor> perm;
-  if (perm_in.has_value()) perm = perm_in->contiguous();
-
-  const int64_t E = x.size(0);
-  const int64_t Cin = x.size(1);
+  const SegmentInputs in = prepare_segments(x_in, ptr_in, perm_in);
+  const at::Tensor& x = in.x;
+  const at::Tensor& ptr = in.ptr;
+  const c10::optional<at::Tensor>& perm = in.perm;
+  const int64_t E = in.E, Cin = in.C, S = in.S;
   const int64_t Cmid = weight_in.size(0);
-  const int64_t S = ptr.numel() - 1;
   at::Tensor out = at::empty({S, Cmid}, x.options());
   at::Tensor arg = at::empty({S, Cmid}, x.options().dtype(at::kLong));
 

@@ -22,6 +22,8 @@
 #include <ATen/Parallel.h>
 #include <c10/util/Exception.h>
 
+#include "eswn_ops/checks.h"
+
 #include <algorithm>
 #include <climits>
 #include <cstdint>
@@ -110,6 +112,28 @@ inline void with_segments(const at::Tensor& ptr, const c10::optional<at::Tensor>
       f(seg, IdentityRows{});
     }
   });
+}
+
+// The inputs of a CPU segment op after check_segments: x (E, C) (the caller checks its dtype and
+// shape first), ptr (S + 1) and perm, all contiguous. The kernels re-check values as they read
+// them (SegmentPtr::bounds, PermRows).
+struct SegmentInputs {
+  at::Tensor x, ptr;
+  c10::optional<at::Tensor> perm;
+  int64_t E = 0, C = 0, S = 0;
+};
+
+inline SegmentInputs prepare_segments(const at::Tensor& x, const at::Tensor& ptr,
+                                      const c10::optional<at::Tensor>& perm) {
+  check_segments(x, ptr, perm);
+  SegmentInputs in;
+  in.x = x.contiguous();
+  in.ptr = ptr.contiguous();
+  if (perm.has_value()) in.perm = perm->contiguous();
+  in.E = x.size(0);
+  in.C = x.size(1);
+  in.S = ptr.numel() - 1;
+  return in;
 }
 
 // Grain size (in segments) for at::parallel_for: about 32K element operations per task, so small

@@ -22,15 +22,11 @@ std::tuple<at::Tensor, at::Tensor> segment_max_cpu(const at::Tensor& x_in,
                                                    const at::Tensor& ptr_in,
                                                    const c10::optional<at::Tensor>& perm_in) {
   check_feature_tensor(x_in, "x", 2, 2);
-  check_segments(x_in, ptr_in, perm_in);
-  const at::Tensor x = x_in.contiguous();
-  const at::Tensor ptr = ptr_in.contiguous();
-  c10::optional<at::Tensor> perm;
-  if (perm_in.has_value()) perm = perm_in->contiguous();
-
-  const int64_t E = x.size(0);
-  const int64_t C = x.size(1);
-  const int64_t S = ptr.numel() - 1;
+  const SegmentInputs in = prepare_segments(x_in, ptr_in, perm_in);
+  const at::Tensor& x = in.x;
+  const at::Tensor& ptr = in.ptr;
+  const c10::optional<at::Tensor>& perm = in.perm;
+  const int64_t E = in.E, C = in.C, S = in.S;
   at::Tensor out = at::empty({S, C}, x.options());
   at::Tensor arg = at::empty({S, C}, x.options().dtype(at::kLong));
 

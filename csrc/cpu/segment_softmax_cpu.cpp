@@ -262,15 +262,11 @@ __attribute__((target("avx2,fma"))) void softmax_backward_f32_avx2(
 at::Tensor segment_softmax_cpu(const at::Tensor& x_in, const at::Tensor& ptr_in,
                                const c10::optional<at::Tensor>& perm_in, bool log) {
   check_feature_tensor(x_in, "x", 2, 2);
-  check_segments(x_in, ptr_in, perm_in);
-  const at::Tensor x = x_in.contiguous();
-  const at::Tensor ptr = ptr_in.contiguous();
-  c10::optional<at::Tensor> perm;
-  if (perm_in.has_value()) perm = perm_in->contiguous();
-
-  const int64_t E = x.size(0);
-  const int64_t C = x.size(1);
-  const int64_t S = ptr.numel() - 1;
+  const SegmentInputs in = prepare_segments(x_in, ptr_in, perm_in);
+  const at::Tensor& x = in.x;
+  const at::Tensor& ptr = in.ptr;
+  const c10::optional<at::Tensor>& perm = in.perm;
+  const int64_t E = in.E, C = in.C, S = in.S;
   at::Tensor out = at::empty_like(x);
 
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(),
@@ -359,16 +355,12 @@ at::Tensor segment_softmax_backward_cpu(const at::Tensor& grad_out_in, const at:
   check_same_device(out_in, "out", grad_out_in, "grad_out");
   TORCH_CHECK_VALUE(grad_out_in.sizes() == out_in.sizes(), "grad_out must have the shape of out (",
                     out_in.sizes(), "), got ", grad_out_in.sizes());
-  check_segments(out_in, ptr_in, perm_in);
+  const SegmentInputs in = prepare_segments(out_in, ptr_in, perm_in);
   const at::Tensor grad_out = grad_out_in.contiguous();
-  const at::Tensor out = out_in.contiguous();
-  const at::Tensor ptr = ptr_in.contiguous();
-  c10::optional<at::Tensor> perm;
-  if (perm_in.has_value()) perm = perm_in->contiguous();
-
-  const int64_t E = out.size(0);
-  const int64_t C = out.size(1);
-  const int64_t S = ptr.numel() - 1;
+  const at::Tensor& out = in.x;
+  const at::Tensor& ptr = in.ptr;
+  const c10::optional<at::Tensor>& perm = in.perm;
+  const int64_t E = in.E, C = in.C, S = in.S;
   at::Tensor grad_x = at::empty_like(out);
 
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(),
