@@ -11,7 +11,7 @@ even split between ties), and dist's gradient is 0 where dist == 0.
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Callable, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -52,6 +52,28 @@ def edge_distance(xa: Tensor, xb: Tensor, src: Tensor, dst: Tensor) -> Tensor:
     return torch.where(positive, safe.sqrt(), torch.zeros_like(sq))
 
 
+def pair_edges(xa: Tensor, xb: Tensor, ptr_a: Tensor, ptr_b: Tensor,
+               keep: Callable[[Tensor, Tensor], Tensor]) -> Tuple[Tensor, Tensor]:
+    """(src, dst), int64 on xa's device, sorted by (src, dst): the pairs (n, m) of the same
+    batch item b for which keep(xa[a0:a1], xb[b0:b1]) (an (a1 - a0, b1 - b0) bool mask) is
+    true. No gradient flows through keep."""
+    pa = ptr_a.long().tolist()
+    pb = ptr_b.long().tolist()
+    srcs, dsts = [], []
+    with torch.no_grad():
+        for b in range(len(pa) - 1):
+            a0, a1, b0, b1 = pa[b], pa[b + 1], pb[b], pb[b + 1]
+            if a1 == a0 or b1 == b0:
+                continue
+            n, m = keep(xa[a0:a1], xb[b0:b1]).nonzero(as_tuple=True)
+            srcs.append(n + a0)
+            dsts.append(m + b0)
+    if not srcs:
+        empty = torch.zeros(0, dtype=torch.long, device=xa.device)
+        return empty, empty.clone()
+    return torch.cat(srcs).to(xa.device), torch.cat(dsts).to(xa.device)
+
+
 def radius_edges(
     xa: Tensor,
     xb: Tensor,
@@ -67,37 +89,23 @@ def radius_edges(
     nearest (ties: smaller dst). Raises ValueError before building the result when the edge
     count exceeds ``max_edges``.
     """
-    pa = ptr_a.long().tolist()
-    pb = ptr_b.long().tolist()
-    srcs, dsts = [], []
-    with torch.no_grad():
-        for b in range(len(pa) - 1):
-            a0, a1, b0, b1 = pa[b], pa[b + 1], pb[b], pb[b + 1]
-            if a1 == a0 or b1 == b0:
-                continue
-            da = xa[a0:a1].double()
-            db = xb[b0:b1].double()
-            d = ((da[:, None, :] - db[None, :, :]) ** 2).sum(-1).sqrt()
-            keep = d <= float(r)
-            if max_neighbors is not None:
-                k = int(max_neighbors)
-                # rank within a row by (distance, dst): a stable sort on distance keeps
-                # the smaller dst first among equal distances.
-                dm = torch.where(keep, d, torch.full_like(d, float("inf")))
-                order = torch.sort(dm, dim=1, stable=True).indices
-                rank = torch.empty_like(order)
-                rank.scatter_(1, order, torch.arange(d.shape[1], device=d.device)
-                              .expand_as(order).contiguous())
-                keep = keep & (rank < k)
-            n, m = keep.nonzero(as_tuple=True)
-            srcs.append(n + a0)
-            dsts.append(m + b0)
-    if srcs:
-        src = torch.cat(srcs).to(xa.device)
-        dst = torch.cat(dsts).to(xa.device)
-    else:
-        src = torch.zeros(0, dtype=torch.long, device=xa.device)
-        dst = torch.zeros(0, dtype=torch.long, device=xa.device)
+    def keep(da: Tensor, db: Tensor) -> Tensor:
+        da, db = da.double(), db.double()
+        d = ((da[:, None, :] - db[None, :, :]) ** 2).sum(-1).sqrt()
+        kept = d <= float(r)
+        if max_neighbors is not None:
+            k = int(max_neighbors)
+            # rank within a row by (distance, dst): a stable sort on distance keeps the
+            # smaller dst first among equal distances.
+            dm = torch.where(kept, d, torch.full_like(d, float("inf")))
+            order = torch.sort(dm, dim=1, stable=True).indices
+            rank = torch.empty_like(order)
+            rank.scatter_(1, order, torch.arange(d.shape[1], device=d.device)
+                          .expand_as(order).contiguous())
+            kept = kept & (rank < k)
+        return kept
+
+    src, dst = pair_edges(xa, xb, ptr_a, ptr_b, keep)
     if max_edges is not None and src.numel() > int(max_edges):
         raise ValueError(
             f"radius_edges would select {src.numel()} edges, more than max_edges={int(max_edges)}"

@@ -82,6 +82,19 @@ def test_flat_and_padded_inputs_agree_and_eval_mode():
         m(flat_a, flat_b)
 
 
+@pytest.mark.parametrize("cls", [ESWN, DenseWeaveNet])
+@pytest.mark.parametrize("kw, name", [
+    (dict(in_channels=0, split=None), "in_channels"),
+    (dict(in_channels=8, split=8), "split"),
+    (dict(in_channels=8, split=0), "split"),
+    (dict(in_channels=8, split=4, layers=0), "layers"),
+    (dict(in_channels=8, split=4, channels=0), "channels"),
+])
+def test_module_sizes_are_checked(cls, kw, name):
+    with pytest.raises(ValueError, match=f"^{name} must"):
+        cls(**kw)
+
+
 def _saved_bytes(fn):
     """Bytes of the distinct tensors autograd saves for backward while fn runs."""
     seen = {}

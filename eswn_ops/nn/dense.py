@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from eswn_ops import _validate as V
-from eswn_ops.nn.eswn import OutputLayer, WeaveLayer, split_features
+from eswn_ops.nn.eswn import WeaveLayer, split_features, weave_layers
 
 
 def _pairwise_distance(a: Tensor, b: Tensor) -> Tensor:
@@ -34,20 +34,10 @@ class DenseWeaveNet(nn.Module):
     def __init__(self, in_channels: int, split: Optional[int] = 16, layers: int = 10,
                  channels: int = 16, normalize: bool = True):
         super().__init__()
-        if split is not None and not (0 < split < in_channels):
-            raise ValueError(f"split must be in (0, in_channels={in_channels}) or None, "
-                             f"got {split}")
+        self.layers, self.out = weave_layers(in_channels, split, layers, channels)
         self.in_channels = in_channels
         self.split = split
         self.normalize = normalize
-        pt = in_channels if split is None else split
-        cin = 2 * pt + 1
-        mods = []
-        for _ in range(layers):
-            mods.append(WeaveLayer(cin, channels, channels))
-            cin = 2 * channels
-        self.layers = nn.ModuleList(mods)
-        self.out = OutputLayer(channels)
 
     @staticmethod
     def _bn(x: Tensor, bn: nn.BatchNorm1d) -> Tensor:

@@ -47,6 +47,29 @@ class OutputLayer(nn.Module):
         self.bn_b = nn.BatchNorm1d(1)
 
 
+def weave_layers(in_channels: int, split: Optional[int], layers: int,
+                 channels: int) -> Tuple[nn.ModuleList, OutputLayer]:
+    """The L weaving layers and the output layer of ESWN and DenseWeaveNet, after checking their
+    sizes. Layer 1 takes the edge input [pa, pb, d] (2 D_s + 1 channels, D_s = split, or
+    in_channels without splitting), every later layer the 2 * channels of [z, cross(z)]."""
+    if in_channels < 1:
+        raise ValueError(f"in_channels must be >= 1, got {in_channels}")
+    if split is not None and not (0 < split < in_channels):
+        raise ValueError(f"split must be in (0, in_channels={in_channels}) or None, "
+                         f"got {split}")
+    if layers < 1:
+        raise ValueError(f"layers must be >= 1, got {layers}")
+    if channels < 1:
+        raise ValueError(f"channels must be >= 1, got {channels}")
+    pt = in_channels if split is None else split
+    cin = 2 * pt + 1
+    mods = []
+    for _ in range(layers):
+        mods.append(WeaveLayer(cin, channels, channels))
+        cin = 2 * channels
+    return nn.ModuleList(mods), OutputLayer(channels)
+
+
 class MatchResult(NamedTuple):
     scores: Tensor  # (E,) P[e] = (sA[e] + sB[e]) / 2
     edges: EdgeSet
@@ -96,11 +119,7 @@ class ESWN(nn.Module):
                  max_edges: Optional[int] = None, memory_efficient: bool = True,
                  impl: str = "eswn", fused="auto", cuda_graphs: bool = False):
         super().__init__()
-        if split is not None and not (0 < split < in_channels):
-            raise ValueError(f"split must be in (0, in_channels={in_channels}) or None, "
-                             f"got {split}")
-        if layers < 1:
-            raise ValueError(f"layers must be >= 1, got {layers}")
+        self.layers, self.out = weave_layers(in_channels, split, layers, channels)
         if cross not in ("mean", "mean_src", "transpose"):
             raise ValueError(f"cross must be 'mean', 'mean_src' or 'transpose', got {cross!r}")
         if impl not in ("eswn", "torch"):
@@ -126,14 +145,6 @@ class ESWN(nn.Module):
                              "'auto' or True)")
         self.cuda_graphs = bool(cuda_graphs)
         self.graph_cache = GraphCache()  # empty until a graphed call; not in the state dict
-        pt = in_channels if split is None else split
-        cin = 2 * pt + 1
-        mods = []
-        for _ in range(layers):
-            mods.append(WeaveLayer(cin, channels, channels))
-            cin = 2 * channels
-        self.layers = nn.ModuleList(mods)
-        self.out = OutputLayer(channels)
 
     # ------------------------------------------------------------------ edges
     def select_edges(self, fa: Tensor, fb: Tensor, ptr_a: Tensor, ptr_b: Tensor,
