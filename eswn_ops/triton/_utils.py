@@ -281,6 +281,17 @@ def group_rows(perm_ptr, start, n, r0, E, BLOCK_R: tl.constexpr, HAS_PERM: tl.co
 
 
 @triton.jit
+def group_tile(perm_ptr, start, n, r0, E, cols, cm, C: tl.constexpr, BLOCK_R: tl.constexpr,
+               HAS_PERM: tl.constexpr, IDX64: tl.constexpr):
+    """The (SEGS, BLOCK_R, BLOCK_C) tile of rows r0 .. r0 + BLOCK_R - 1 of the group's segments
+    (group_rows) and columns cols (valid where cm): (local index, mask, element offsets)."""
+    loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
+    m3 = pm[:, :, None] & cm[None, None, :]
+    off = row[:, :, None] * C + cols[None, None, :]
+    return loc, m3, off
+
+
+@triton.jit
 def argmax_combine(v1, i1, v2, i2):
     """Total order for (value, index) pairs: NaN > +inf > ... > -inf; equal values (and NaN vs
     NaN) go to the smaller index. Commutative and associative (indices are distinct)."""

@@ -29,8 +29,8 @@ from torch.library import wrap_triton
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, argmax_combine, block_c, block_rows, cdiv,
-                                    check_float, check_segments, fits_int32, group_rows, seg_group,
-                                    seg_tile, store_argmax)
+                                    check_float, check_segments, fits_int32, group_tile,
+                                    seg_group, seg_tile, store_argmax)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
 # benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
@@ -56,10 +56,9 @@ def _segment_max_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E,
     bv = tl.full([SEGS, BLOCK_C], float("-inf"), x_ptr.dtype.element_ty)
     maxn = tl.max(n, axis=0)
     for r0 in range(0, maxn, BLOCK_R):
-        loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
-        m3 = pm[:, :, None] & cm[None, None, :]
-        v = tl.load(x_ptr + row[:, :, None] * C + cols[None, None, :], mask=m3,
-                    other=float("-inf"))
+        loc, m3, off = group_tile(perm_ptr, start, n, r0, E, cols, cm, C, BLOCK_R,
+                                  HAS_PERM, IDX64)
+        v = tl.load(x_ptr + off, mask=m3, other=float("-inf"))
         i3 = tl.where(m3, loc[None, :, None], BIG)
         tv, ti = tl.reduce((v, i3), 1, argmax_combine)
         bv, bi = argmax_combine(bv, bi, tv, ti)

@@ -22,7 +22,7 @@ from torch.library import wrap_triton
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
-                                    group_rows, seg_group, seg_tile, zero_uncovered)
+                                    group_tile, seg_group, seg_tile, zero_uncovered)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
 # benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
@@ -45,9 +45,8 @@ def _mean_gather_kernel(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
     cnt = tl.maximum(n, 1).to(ACC)
     maxn = tl.max(n, axis=0)
     if maxn <= BLOCK_R:
-        loc, row, pm = group_rows(perm_ptr, start, n, 0, E, BLOCK_R, HAS_PERM, IDX64)
-        m3 = pm[:, :, None] & cm[None, None, :]
-        off = row[:, :, None] * C + cols[None, None, :]
+        loc, m3, off = group_tile(perm_ptr, start, n, 0, E, cols, cm, C, BLOCK_R,
+                                  HAS_PERM, IDX64)
         v = tl.load(x_ptr + off, mask=m3, other=0.0).to(ACC)
         mean = tl.sum(v, axis=1) / cnt[:, None]
         val = tl.zeros([SEGS, BLOCK_R, BLOCK_C], ACC) + mean[:, None, :]
@@ -55,18 +54,17 @@ def _mean_gather_kernel(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
     else:
         acc = tl.zeros([SEGS, BLOCK_C], ACC)
         for r0 in range(0, maxn, BLOCK_R):
-            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
-            m3 = pm[:, :, None] & cm[None, None, :]
-            v = tl.load(x_ptr + row[:, :, None] * C + cols[None, None, :], mask=m3,
-                        other=0.0).to(ACC)
+            loc, m3, off = group_tile(perm_ptr, start, n, r0, E, cols, cm, C, BLOCK_R,
+                                      HAS_PERM, IDX64)
+            v = tl.load(x_ptr + off, mask=m3, other=0.0).to(ACC)
             acc += tl.sum(v, axis=1)
         mean = acc / cnt[:, None]
         val = (tl.zeros([SEGS, BLOCK_R, BLOCK_C], ACC)
                + mean[:, None, :]).to(out_ptr.dtype.element_ty)
         for r0 in range(0, maxn, BLOCK_R):
-            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
-            m3 = pm[:, :, None] & cm[None, None, :]
-            tl.store(out_ptr + row[:, :, None] * C + cols[None, None, :], val, mask=m3)
+            loc, m3, off = group_tile(perm_ptr, start, n, r0, E, cols, cm, C, BLOCK_R,
+                                      HAS_PERM, IDX64)
+            tl.store(out_ptr + off, val, mask=m3)
 
 
 @triton_op_with_body("eswn_ops::triton_segment_mean_gather")

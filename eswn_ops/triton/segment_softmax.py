@@ -28,7 +28,7 @@ from torch.library import wrap_triton
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
-                                    group_rows, max_nan_combine, seg_group, seg_tile,
+                                    group_tile, max_nan_combine, seg_group, seg_tile,
                                     zero_uncovered)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
@@ -60,9 +60,8 @@ def _softmax_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
     zero_uncovered(out_ptr, ptr_ptr, perm_ptr, S, E, C, cols, cm, HAS_PERM, 64, BLOCK_C)
     maxn = tl.max(n, axis=0)
     if maxn <= BLOCK_R:
-        loc, row, pm = group_rows(perm_ptr, start, n, 0, E, BLOCK_R, HAS_PERM, IDX64)
-        m3 = pm[:, :, None] & cm[None, None, :]
-        off = row[:, :, None] * C + cols[None, None, :]
+        loc, m3, off = group_tile(perm_ptr, start, n, 0, E, cols, cm, C, BLOCK_R,
+                                  HAS_PERM, IDX64)
         v = tl.load(x_ptr + off, mask=m3, other=float("-inf")).to(ACC)
         mx = _finite_shift(tl.reduce(v, 1, max_nan_combine))
         sh = v - mx[:, None, :]
@@ -77,10 +76,9 @@ def _softmax_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
         mx = tl.full([SEGS, BLOCK_C], float("-inf"), ACC)
         den = tl.zeros([SEGS, BLOCK_C], ACC)
         for r0 in range(0, maxn, BLOCK_R):
-            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
-            m3 = pm[:, :, None] & cm[None, None, :]
-            v = tl.load(x_ptr + row[:, :, None] * C + cols[None, None, :], mask=m3,
-                        other=float("-inf")).to(ACC)
+            loc, m3, off = group_tile(perm_ptr, start, n, r0, E, cols, cm, C, BLOCK_R,
+                                      HAS_PERM, IDX64)
+            v = tl.load(x_ptr + off, mask=m3, other=float("-inf")).to(ACC)
             nmx = max_nan_combine(mx, tl.reduce(v, 1, max_nan_combine))
             s_old = _finite_shift(mx)
             s_new = _finite_shift(nmx)
@@ -90,9 +88,8 @@ def _softmax_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
         shift = _finite_shift(mx)
         logden = tl.log(den)
         for r0 in range(0, maxn, BLOCK_R):
-            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
-            m3 = pm[:, :, None] & cm[None, None, :]
-            off = row[:, :, None] * C + cols[None, None, :]
+            loc, m3, off = group_tile(perm_ptr, start, n, r0, E, cols, cm, C, BLOCK_R,
+                                      HAS_PERM, IDX64)
             v = tl.load(x_ptr + off, mask=m3, other=0.0).to(ACC)
             sh = v - shift[:, None, :]
             if LOG:
@@ -114,9 +111,8 @@ def _softmax_bwd(g_ptr, o_ptr, ptr_ptr, perm_ptr, gx_ptr, S, E,
     zero_uncovered(gx_ptr, ptr_ptr, perm_ptr, S, E, C, cols, cm, HAS_PERM, 64, BLOCK_C)
     maxn = tl.max(n, axis=0)
     if maxn <= BLOCK_R:
-        loc, row, pm = group_rows(perm_ptr, start, n, 0, E, BLOCK_R, HAS_PERM, IDX64)
-        m3 = pm[:, :, None] & cm[None, None, :]
-        off = row[:, :, None] * C + cols[None, None, :]
+        loc, m3, off = group_tile(perm_ptr, start, n, 0, E, cols, cm, C, BLOCK_R,
+                                  HAS_PERM, IDX64)
         g = tl.load(g_ptr + off, mask=m3, other=0.0).to(ACC)
         o = tl.load(o_ptr + off, mask=m3, other=0.0).to(ACC)
         if LOG:
@@ -129,18 +125,16 @@ def _softmax_bwd(g_ptr, o_ptr, ptr_ptr, perm_ptr, gx_ptr, S, E,
     else:
         dot = tl.zeros([SEGS, BLOCK_C], ACC)
         for r0 in range(0, maxn, BLOCK_R):
-            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
-            m3 = pm[:, :, None] & cm[None, None, :]
-            off = row[:, :, None] * C + cols[None, None, :]
+            loc, m3, off = group_tile(perm_ptr, start, n, r0, E, cols, cm, C, BLOCK_R,
+                                      HAS_PERM, IDX64)
             g = tl.load(g_ptr + off, mask=m3, other=0.0).to(ACC)
             if LOG:
                 dot += tl.sum(g, axis=1)
             else:
                 dot += tl.sum(g * tl.load(o_ptr + off, mask=m3, other=0.0).to(ACC), axis=1)
         for r0 in range(0, maxn, BLOCK_R):
-            loc, row, pm = group_rows(perm_ptr, start, n, r0, E, BLOCK_R, HAS_PERM, IDX64)
-            m3 = pm[:, :, None] & cm[None, None, :]
-            off = row[:, :, None] * C + cols[None, None, :]
+            loc, m3, off = group_tile(perm_ptr, start, n, r0, E, cols, cm, C, BLOCK_R,
+                                      HAS_PERM, IDX64)
             g = tl.load(g_ptr + off, mask=m3, other=0.0).to(ACC)
             o = tl.load(o_ptr + off, mask=m3, other=0.0).to(ACC)
             if LOG:
