@@ -114,6 +114,18 @@ def node_fwd_kernel(xa_p, xb_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, P1A_p, P2A_p, 
 # shared pieces of the segment kernels
 # ------------------------------------------------------------------------------------------
 @triton.jit
+def _channels(CE, CO, CMID, COUT, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
+              BC: tl.constexpr):
+    """Channel ranges and masks of the segment kernels: the edge part x1 (CE), the other part
+    (CO), phi1's outputs (CMID) and phi2's (COUT), padded to the blocks BE, BO, BM, BC."""
+    ke = tl.arange(0, BE)
+    ko = tl.arange(0, BO)
+    cmv = tl.arange(0, BM)
+    cc = tl.arange(0, BC)
+    return ke, ke < CE, ko, ko < CO, cmv, cmv < CMID, cc, cc < COUT
+
+
+@triton.jit
 def _load_t(w_p, rows, rmask, ks, kmask, stride, off, ACC: tl.constexpr):
     """(K, R) tile: T[k, r] = W[rows[r], off + ks[k]]."""
     return tl.load(w_p + rows[None, :] * stride + off + ks[:, None],
@@ -143,6 +155,26 @@ def _load_rows(x_p, oth_p, F_oth_p, row, pm, ke, kem, ko, kom, CE, CO,
     return x, u
 
 
+@triton.jit
+def _edge_proj(x1_p, x2_p, oth_p, P_p, row, pm, ke, kem, ko, kom, cv, cvm, CE, CO, NP, weT, woT,
+               c, IS_F64: tl.constexpr, MODE: tl.constexpr, ACC: tl.constexpr):
+    """(BR, BV) tile of one linear layer over z: x1[row] @ weT + c, plus x2[row] @ woT (MODE 2,
+    the other part is edge level) or the other node's projection P[oth[row], cv] (MODE 0/1,
+    NP columns). Rows and columns outside pm / cvm read 0."""
+    x = tl.load(x1_p + row[:, None] * CE + ke[None, :], mask=pm[:, None] & kem[None, :],
+                other=0.0).to(ACC)
+    y = _mm(x, weT, IS_F64) + c[None, :]
+    if MODE == 2:
+        x2 = tl.load(x2_p + row[:, None] * CO + ko[None, :], mask=pm[:, None] & kom[None, :],
+                     other=0.0).to(ACC)
+        y += _mm(x2, woT, IS_F64)
+    else:
+        o = tl.load(oth_p + row, mask=pm, other=0).to(tl.int64)
+        y += tl.load(P_p + o[:, None] * NP + cv[None, :], mask=pm[:, None] & cvm[None, :],
+                     other=0.0).to(ACC)
+    return y
+
+
 # ------------------------------------------------------------------------------------------
 # forward 2: segment kernel (h = segment max of phi1(z), arg; v = phi2; BN partial stats)
 # ------------------------------------------------------------------------------------------
@@ -155,14 +187,7 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
                   BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
-    ke = tl.arange(0, BE)
-    kem = ke < CE
-    ko = tl.arange(0, BO)
-    kom = ko < CO
-    cmv = tl.arange(0, BM)
-    cmm = cmv < CMID
-    cc = tl.arange(0, BC)
-    ccm = cc < COUT
+    ke, kem, ko, kom, cmv, cmm, cc, ccm = _channels(CE, CO, CMID, COUT, BE, BO, BM, BC)
     w1eT = _load_t(w1_p, cmv, cmm, ke, kem, CIN, OFF_E, ACC)     # (BE, BM)
     w2eT = _load_t(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)      # (BE, BC)
     w2h = _load_m(w2_p, cc, ccm, cmv, cmm, W2S, CIN, ACC)        # (BC, BM)
@@ -171,6 +196,9 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
     if MODE == 2:
         w1oT = _load_t(w1_p, cmv, cmm, ko, kom, CIN, OFF_O, ACC)  # (BO, BM)
         w2oT = _load_t(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)   # (BO, BC)
+    else:  # the other part comes from the node projections P1, P2; _edge_proj ignores these
+        w1oT = w1eT
+        w2oT = w2eT
     if MODE == 0:
         w1n = _load_m(w1_p, cmv, cmm, ko, kom, CIN, 0, ACC)       # (BM, BO) own cols
         w2n = _load_m(w2_p, cc, ccm, ko, kom, W2S, 0, ACC)        # (BC, BO)
@@ -192,17 +220,8 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
         for p in range(start, end, BR):
             pos = p + tl.arange(0, BR)
             row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
-            x = tl.load(x1_p + row[:, None] * CE + ke[None, :],
-                        mask=pm[:, None] & kem[None, :], other=0.0).to(ACC)
-            y = _mm(x, w1eT, IS_F64) + c1[None, :]
-            if MODE == 2:
-                x2 = tl.load(x2_p + row[:, None] * CO + ko[None, :],
-                             mask=pm[:, None] & kom[None, :], other=0.0).to(ACC)
-                y += _mm(x2, w1oT, IS_F64)
-            else:
-                o = tl.load(oth_p + row, mask=pm, other=0).to(tl.int64)
-                y += tl.load(P1_p + o[:, None] * CMID + cmv[None, :],
-                             mask=pm[:, None] & cmm[None, :], other=0.0).to(ACC)
+            y = _edge_proj(x1_p, x2_p, oth_p, P1_p, row, pm, ke, kem, ko, kom, cmv, cmm, CE,
+                           CO, CMID, w1eT, w1oT, c1, IS_F64, MODE, ACC)
             best, bnan, bpos = argmax_merge(y, pm[:, None] & cmm[None, :], pos, best, bnan,
                                             bpos)
         has = bpos >= 0
@@ -215,17 +234,8 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
         for p in range(start, end, BR):
             pos = p + tl.arange(0, BR)
             row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
-            x = tl.load(x1_p + row[:, None] * CE + ke[None, :],
-                        mask=pm[:, None] & kem[None, :], other=0.0).to(ACC)
-            v = _mm(x, w2eT, IS_F64) + hq[None, :]
-            if MODE == 2:
-                x2 = tl.load(x2_p + row[:, None] * CO + ko[None, :],
-                             mask=pm[:, None] & kom[None, :], other=0.0).to(ACC)
-                v += _mm(x2, w2oT, IS_F64)
-            else:
-                o = tl.load(oth_p + row, mask=pm, other=0).to(tl.int64)
-                v += tl.load(P2_p + o[:, None] * COUT + cc[None, :],
-                             mask=pm[:, None] & ccm[None, :], other=0.0).to(ACC)
+            v = _edge_proj(x1_p, x2_p, oth_p, P2_p, row, pm, ke, kem, ko, kom, cc, ccm, CE,
+                           CO, COUT, w2eT, w2oT, hq, IS_F64, MODE, ACC)
             vm = pm[:, None] & ccm[None, :]
             tl.store(v_p + row[:, None] * COUT + cc[None, :], v.to(v_p.dtype.element_ty),
                      mask=vm)
@@ -389,14 +399,7 @@ def _seg_b1_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
                  BC: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
-    ke = tl.arange(0, BE)
-    kem = ke < CE
-    ko = tl.arange(0, BO)
-    kom = ko < CO
-    cmv = tl.arange(0, BM)
-    cmm = cmv < CMID
-    cc = tl.arange(0, BC)
-    ccm = cc < COUT
+    ke, kem, ko, kom, cmv, cmm, cc, ccm = _channels(CE, CO, CMID, COUT, BE, BO, BM, BC)
     w2eT = _load_t(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)
     w2oT = _load_t(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)
     w2h = _load_m(w2_p, cc, ccm, cmv, cmm, W2S, CIN, ACC)
@@ -539,14 +542,7 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
                  BC: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
-    ke = tl.arange(0, BE)
-    kem = ke < CE
-    ko = tl.arange(0, BO)
-    kom = ko < CO
-    cmv = tl.arange(0, BM)
-    cmm = cmv < CMID
-    cc = tl.arange(0, BC)
-    ccm = cc < COUT
+    ke, kem, ko, kom, cmv, cmm, cc, ccm = _channels(CE, CO, CMID, COUT, BE, BO, BM, BC)
     w2eT = _load_t(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)   # (BE, BC)
     w2oT = _load_t(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)   # (BO, BC)
     w2e = _load_m(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)    # (BC, BE)
