@@ -391,6 +391,24 @@ def _recompute_v(x, u, w2eT, w2oT, hq, IS_F64: tl.constexpr):
 
 
 @triton.jit
+def _bn_prelu_back(x1_p, oth_p, F_oth_p, dg_p, row, pm, ke, kem, ko, kom, cc, ccm, CE, CO,
+                   COUT, w2eT, w2oT, hq, mu, inv, bw, bb, a, IS_F64: tl.constexpr,
+                   MODE: tl.constexpr, ACC: tl.constexpr):
+    """One tile of rows of a stream, back through g = PReLU(BN(v)) with v recomputed:
+    (x, u, vm, vh, o, dg, do) = the tile's inputs (_load_rows), its (row, channel) mask, the
+    normalised v (0 off the mask), the BN output, the incoming gradient dg (0 off the mask) and
+    the gradient at o."""
+    x, u = _load_rows(x1_p, oth_p, F_oth_p, row, pm, ke, kem, ko, kom, CE, CO, MODE, ACC)
+    v = _recompute_v(x, u, w2eT, w2oT, hq, IS_F64)
+    vm = pm[:, None] & ccm[None, :]
+    dg = tl.load(dg_p + row[:, None] * COUT + cc[None, :], mask=vm, other=0.0).to(ACC)
+    vh = tl.where(vm, (v - mu[None, :]) * inv[None, :], 0.0)
+    o = vh * bw[None, :] + bb[None, :]
+    do = tl.where(o > 0, dg, a * dg)
+    return x, u, vm, vh, o, dg, do
+
+
+@triton.jit
 def _seg_b1_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H_p, dg_p,
                  stat_p, bnw_p, bnb_p, pw_p, ND_p, part_p, w2_p, b2_p,
                  NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
@@ -426,20 +444,14 @@ def _seg_b1_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
         for p in range(start, end, BR):
             pos = p + tl.arange(0, BR)
             row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
-            x, u = _load_rows(x1_p, oth_p, F_oth_p, row, pm, ke, kem, ko, kom, CE, CO,
-                              MODE, ACC)
-            v = _recompute_v(x, u, w2eT, w2oT, hq, IS_F64)
-            vm = pm[:, None] & ccm[None, :]
-            dg = tl.load(dg_p + row[:, None] * COUT + cc[None, :], mask=vm,
-                         other=0.0).to(ACC)
-            vh = tl.where(vm, (v - mu[None, :]) * inv[None, :], 0.0)
-            o = vh * bw[None, :] + bb[None, :]
-            pos_o = o > 0
-            do = tl.where(pos_o, dg, a * dg)
+            x, u, vm, vh, o, dg, do = _bn_prelu_back(x1_p, oth_p, F_oth_p, dg_p, row, pm, ke,
+                                                     kem, ko, kom, cc, ccm, CE, CO, COUT,
+                                                     w2eT, w2oT, hq, mu, inv, bw, bb, a,
+                                                     IS_F64, MODE, ACC)
             sd += tl.sum(do, axis=0)
             sv += tl.sum(vh, axis=0)
             psdv += tl.sum(do * vh, axis=0)
-            ppr += tl.sum(tl.where(pos_o, 0.0, o * dg), axis=0)  # dg = 0 off the rows
+            ppr += tl.sum(tl.where(o > 0, 0.0, o * dg), axis=0)  # dg = 0 off the rows
         tl.store(ND_p + nd * 2 * BC + cc, sd, mask=valid & (cc < BC))
         tl.store(ND_p + nd * 2 * BC + BC + cc, sv, mask=valid & (cc < BC))
         psd += sd
@@ -597,15 +609,10 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
         for p in range(start, end, BR):
             pos = p + tl.arange(0, BR)
             row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
-            x, u = _load_rows(x1_p, oth_p, F_oth_p, row, pm, ke, kem, ko, kom, CE, CO,
-                              MODE, ACC)
-            v = _recompute_v(x, u, w2eT, w2oT, hq, IS_F64)
-            vm = pm[:, None] & ccm[None, :]
-            dg = tl.load(dg_p + row[:, None] * COUT + cc[None, :], mask=vm,
-                         other=0.0).to(ACC)
-            vh = (v - mu[None, :]) * inv[None, :]
-            o = vh * bw[None, :] + bb[None, :]
-            do = tl.where(o > 0, dg, a * dg)
+            x, u, vm, vh, o, dg, do = _bn_prelu_back(x1_p, oth_p, F_oth_p, dg_p, row, pm, ke,
+                                                     kem, ko, kom, cc, ccm, CE, CO, COUT,
+                                                     w2eT, w2oT, hq, mu, inv, bw, bb, a,
+                                                     IS_F64, MODE, ACC)
             dv = tl.where(vm, kk[None, :] * (do - am[None, :] - vh * bm[None, :]), 0.0)
             hit = (pos[:, None] == ap[None, :]) & pm[:, None]
             dy1 = tl.where(hit, dh[None, :], 0.0)
