@@ -354,3 +354,16 @@ def zero_uncovered(out_ptr, ptr_ptr, perm_ptr, S, E, C: tl.constexpr, cols, cm,
         ok = qm & (row >= 0) & (row < E)
         z = tl.zeros([BLOCK_U, BLOCK_C], out_ptr.dtype.element_ty)
         tl.store(out_ptr + row[:, None] * C + cols[None, :], z, mask=ok[:, None] & cm[None, :])
+
+
+@triton.jit
+def row_group_start(out_ptr, ptr_ptr, perm_ptr, S, E, C: tl.constexpr, SEGS: tl.constexpr,
+                    BLOCK_C: tl.constexpr, HAS_PERM: tl.constexpr, IDX64: tl.constexpr):
+    """Start of the kernels that write one output row per input row (segment_mean_gather,
+    segment_softmax and its backward): the program's segment group (seg_group), its column
+    block and mask, after zeroing out's rows in no segment (zero_uncovered)."""
+    segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
+    cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
+    cm = cols < C
+    zero_uncovered(out_ptr, ptr_ptr, perm_ptr, S, E, C, cols, cm, HAS_PERM, 64, BLOCK_C)
+    return start, n, cols, cm

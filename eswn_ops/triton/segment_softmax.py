@@ -28,8 +28,7 @@ from torch.library import wrap_triton
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
-                                    group_tile, max_nan_combine, seg_group, seg_tile,
-                                    zero_uncovered)
+                                    group_tile, max_nan_combine, row_group_start, seg_tile)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
 # benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2"); the
@@ -54,10 +53,8 @@ def _softmax_fwd(x_ptr, ptr_ptr, perm_ptr, out_ptr, S, E,
                  IS_F64: tl.constexpr, IDX64: tl.constexpr, SEGS: tl.constexpr,
                  BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
-    segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
-    cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
-    cm = cols < C
-    zero_uncovered(out_ptr, ptr_ptr, perm_ptr, S, E, C, cols, cm, HAS_PERM, 64, BLOCK_C)
+    start, n, cols, cm = row_group_start(out_ptr, ptr_ptr, perm_ptr, S, E, C, SEGS, BLOCK_C,
+                                         HAS_PERM, IDX64)
     maxn = tl.max(n, axis=0)
     if maxn <= BLOCK_R:
         loc, m3, off = group_tile(perm_ptr, start, n, 0, E, cols, cm, C, BLOCK_R,
@@ -105,10 +102,8 @@ def _softmax_bwd(g_ptr, o_ptr, ptr_ptr, perm_ptr, gx_ptr, S, E,
                  IS_F64: tl.constexpr, IDX64: tl.constexpr, SEGS: tl.constexpr,
                  BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
-    segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
-    cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
-    cm = cols < C
-    zero_uncovered(gx_ptr, ptr_ptr, perm_ptr, S, E, C, cols, cm, HAS_PERM, 64, BLOCK_C)
+    start, n, cols, cm = row_group_start(gx_ptr, ptr_ptr, perm_ptr, S, E, C, SEGS, BLOCK_C,
+                                         HAS_PERM, IDX64)
     maxn = tl.max(n, axis=0)
     if maxn <= BLOCK_R:
         loc, m3, off = group_tile(perm_ptr, start, n, 0, E, cols, cm, C, BLOCK_R,
