@@ -506,18 +506,18 @@ std::tuple<at::Tensor, at::Tensor> radius_edges_backward_cuda(
   at::Tensor sorted_dst = std::get<0>(sorted).contiguous();
   at::Tensor order = std::get<1>(sorted).contiguous();
   ESWN_DISPATCH_FEATURES(st, "radius_edges_backward_cuda", [&] {
-    if (NA > 0) {
-      radius_backward_xa_kernel<scalar_t><<<grid_for(NA, 8), 256, 0, stream>>>(
+    if (NA > 0) {  // xa: the edges are sorted by src
+      radius_backward_side_kernel<scalar_t><<<grid_for(NA, 8), 256, 0, stream>>>(
           g.data_ptr<scalar_t>(), xa.data_ptr<scalar_t>(), xb.data_ptr<scalar_t>(),
-          src.data_ptr<int64_t>(), dst.data_ptr<int64_t>(), dist.data_ptr<scalar_t>(),
+          src.data_ptr<int64_t>(), nullptr, dst.data_ptr<int64_t>(), dist.data_ptr<scalar_t>(),
           gxa.data_ptr<scalar_t>(), NA, NB, E, D);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
-    if (NB > 0) {
-      radius_backward_xb_kernel<scalar_t><<<grid_for(NB, 8), 256, 0, stream>>>(
-          g.data_ptr<scalar_t>(), xa.data_ptr<scalar_t>(), xb.data_ptr<scalar_t>(),
-          src.data_ptr<int64_t>(), sorted_dst.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
-          dist.data_ptr<scalar_t>(), gxb.data_ptr<scalar_t>(), NA, NB, E, D);
+    if (NB > 0) {  // xb: through the stable sort by dst
+      radius_backward_side_kernel<scalar_t><<<grid_for(NB, 8), 256, 0, stream>>>(
+          g.data_ptr<scalar_t>(), xb.data_ptr<scalar_t>(), xa.data_ptr<scalar_t>(),
+          sorted_dst.data_ptr<int64_t>(), order.data_ptr<int64_t>(), src.data_ptr<int64_t>(),
+          dist.data_ptr<scalar_t>(), gxb.data_ptr<scalar_t>(), NB, NA, E, D);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
   });

@@ -582,65 +582,40 @@ __global__ void __launch_bounds__(256)
   }
 }
 
+// Gradient of the edge distances w.r.t. one side's points, one warp per point n of that side
+// ("self"): gx[n] = sum over n's edges e of g[e] / dist[e] * (x_self[n] - x_other[other[e]])
+// (0 for dist[e] == 0, the reference's subgradient), edges in the order of keys (the sorted
+// self ids): for xa the edges themselves (sorted by src, order = nullptr), for xb the edges
+// sorted by dst, e = order[i]. Out-of-range entries are skipped.
 template <typename scalar_t>
-__global__ void radius_backward_xa_kernel(const scalar_t* __restrict__ g,
-                                          const scalar_t* __restrict__ xa,
-                                          const scalar_t* __restrict__ xb,
-                                          const int64_t* __restrict__ src,
-                                          const int64_t* __restrict__ dst,
-                                          const scalar_t* __restrict__ dist,
-                                          scalar_t* __restrict__ gxa, int64_t NA, int64_t NB,
-                                          int64_t E, int64_t D) {
+__global__ void radius_backward_side_kernel(const scalar_t* __restrict__ g,
+                                            const scalar_t* __restrict__ x_self,
+                                            const scalar_t* __restrict__ x_other,
+                                            const int64_t* __restrict__ keys,
+                                            const int64_t* __restrict__ order,
+                                            const int64_t* __restrict__ other,
+                                            const scalar_t* __restrict__ dist,
+                                            scalar_t* __restrict__ gx, int64_t N_self,
+                                            int64_t N_other, int64_t E, int64_t D) {
   using acc = acc_t<scalar_t>;
   const int lane = threadIdx.x & 31;
-  for (int64_t n = warp_first(); n < NA; n += warp_step()) {
-    const int64_t lo = lower_bound_i64(src, E, n);
-    const int64_t hi = lower_bound_i64(src, E, n + 1);
+  for (int64_t n = warp_first(); n < N_self; n += warp_step()) {
+    const int64_t lo = lower_bound_i64(keys, E, n);
+    const int64_t hi = lower_bound_i64(keys, E, n + 1);
     for (int64_t d0 = 0; d0 < D; d0 += 32) {
       const int64_t d = d0 + lane;
-      const acc xv = d < D ? static_cast<acc>(xa[n * D + d]) : acc(0);
-      acc sum = acc(0);
-      for (int64_t e = lo; e < hi; ++e) {
-        const int64_t m = dst[e];
-        const acc de = static_cast<acc>(dist[e]);
-        if (m < 0 || m >= NB || de == acc(0)) continue;
-        const acc coef = static_cast<acc>(g[e]) / de;
-        if (d < D) sum += coef * (xv - static_cast<acc>(xb[m * D + d]));
-      }
-      if (d < D) gxa[n * D + d] = static_cast<scalar_t>(sum);
-    }
-  }
-}
-
-template <typename scalar_t>
-__global__ void radius_backward_xb_kernel(const scalar_t* __restrict__ g,
-                                          const scalar_t* __restrict__ xa,
-                                          const scalar_t* __restrict__ xb,
-                                          const int64_t* __restrict__ src,
-                                          const int64_t* __restrict__ sorted_dst,
-                                          const int64_t* __restrict__ order,
-                                          const scalar_t* __restrict__ dist,
-                                          scalar_t* __restrict__ gxb, int64_t NA, int64_t NB,
-                                          int64_t E, int64_t D) {
-  using acc = acc_t<scalar_t>;
-  const int lane = threadIdx.x & 31;
-  for (int64_t m = warp_first(); m < NB; m += warp_step()) {
-    const int64_t lo = lower_bound_i64(sorted_dst, E, m);
-    const int64_t hi = lower_bound_i64(sorted_dst, E, m + 1);
-    for (int64_t d0 = 0; d0 < D; d0 += 32) {
-      const int64_t d = d0 + lane;
-      const acc xv = d < D ? static_cast<acc>(xb[m * D + d]) : acc(0);
+      const acc xv = d < D ? static_cast<acc>(x_self[n * D + d]) : acc(0);
       acc sum = acc(0);
       for (int64_t i = lo; i < hi; ++i) {
-        const int64_t e = order[i];
+        const int64_t e = order != nullptr ? order[i] : i;
         if (e < 0 || e >= E) continue;
-        const int64_t n = src[e];
+        const int64_t m = other[e];
         const acc de = static_cast<acc>(dist[e]);
-        if (n < 0 || n >= NA || de == acc(0)) continue;
+        if (m < 0 || m >= N_other || de == acc(0)) continue;
         const acc coef = static_cast<acc>(g[e]) / de;
-        if (d < D) sum += coef * (static_cast<acc>(xa[n * D + d]) - xv);
+        if (d < D) sum += coef * (xv - static_cast<acc>(x_other[m * D + d]));
       }
-      if (d < D) gxb[m * D + d] = static_cast<scalar_t>(-sum);
+      if (d < D) gx[n * D + d] = static_cast<scalar_t>(sum);
     }
   }
 }
