@@ -98,6 +98,15 @@ def check_index(name: str, t: torch.Tensor, device: torch.device) -> None:
         raise ValueError(f"{name} is on {t.device}, expected {device}")
 
 
+def segment_index_args(ptr: torch.Tensor, perm):
+    """(ptr, perm_arg, has_perm) as the segment kernels take them: contiguous, and without perm
+    ptr stands in for the perm pointer (never read: HAS_PERM is False)."""
+    ptr = ptr.contiguous()
+    if perm is None:
+        return ptr, ptr, False
+    return ptr, perm.contiguous(), True
+
+
 def check_segments(x: torch.Tensor, ptr: torch.Tensor, perm) -> None:
     """Cheap (host-sync-free) checks shared by the segment ops."""
     check_index("ptr", ptr, x.device)

@@ -34,7 +34,7 @@ from torch.library import wrap_triton
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_combine, block_c, cdiv,
                                     check_float, check_segments, fits_int32, group_rows, pow2,
-                                    seg_group, seg_tile, store_argmax)
+                                    seg_group, seg_tile, segment_index_args, store_argmax)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
 # benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
@@ -187,9 +187,7 @@ def _lsm_op(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
     x = x.contiguous()
     weight = weight.contiguous()
     bias = bias.contiguous()
-    ptr = ptr.contiguous()
-    has_perm = perm is not None
-    perm_arg = perm.contiguous() if has_perm else ptr
+    ptr, perm_arg, has_perm = segment_index_args(ptr, perm)
     out = torch.empty((S, CMID), dtype=x.dtype, device=x.device)
     arg = torch.empty((S, CMID), dtype=torch.int64, device=x.device)
     cfg = CONFIG["perm" if has_perm else "src"]

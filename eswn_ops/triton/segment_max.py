@@ -30,7 +30,7 @@ from torch.library import wrap_triton
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, argmax_combine, block_c, block_rows, cdiv,
                                     check_float, check_segments, fits_int32, group_tile,
-                                    seg_group, seg_tile, store_argmax)
+                                    seg_group, seg_tile, segment_index_args, store_argmax)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
 # benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
@@ -89,9 +89,7 @@ def _segment_max_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tu
         return (x.new_zeros((S, C)),
                 torch.full((S, C), -1, dtype=torch.int64, device=x.device))
     x = x.contiguous()
-    ptr = ptr.contiguous()
-    has_perm = perm is not None
-    perm_arg = perm.contiguous() if has_perm else ptr
+    ptr, perm_arg, has_perm = segment_index_args(ptr, perm)
     out = torch.empty((S, C), dtype=x.dtype, device=x.device)
     arg = torch.empty((S, C), dtype=torch.int64, device=x.device)
     SEGS, BR, BC, nw = seg_tile(CONFIG["perm" if has_perm else "src"], C, E, S, has_perm)

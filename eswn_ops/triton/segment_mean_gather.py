@@ -22,7 +22,7 @@ from torch.library import wrap_triton
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
-                                    group_tile, row_group_start, seg_tile)
+                                    group_tile, row_group_start, seg_tile, segment_index_args)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
 # benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
@@ -75,9 +75,7 @@ def _mean_gather_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Te
         return torch.zeros_like(x, memory_format=torch.contiguous_format)
     out = torch.empty_like(x, memory_format=torch.contiguous_format)
     x = x.contiguous()
-    ptr = ptr.contiguous()
-    has_perm = perm is not None
-    perm_arg = perm.contiguous() if has_perm else ptr
+    ptr, perm_arg, has_perm = segment_index_args(ptr, perm)
     SEGS, BR, BC, nw = seg_tile(CONFIG["perm" if has_perm else "src"], C, E, S, has_perm)
     wrap_triton(_mean_gather_kernel)[(cdiv(S, SEGS), cdiv(C, BC))](
         x, ptr, perm_arg, out, S, E, C=C, HAS_PERM=has_perm,

@@ -28,7 +28,8 @@ from torch.library import wrap_triton
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
-                                    group_tile, max_nan_combine, row_group_start, seg_tile)
+                                    group_tile, max_nan_combine, row_group_start, seg_tile,
+                                    segment_index_args)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
 # benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2"); the
@@ -141,10 +142,8 @@ def _softmax_bwd(g_ptr, o_ptr, ptr_ptr, perm_ptr, gx_ptr, S, E,
 
 def _launch(kernel, key, tensors, ptr, perm, out, E, C, log, dtype):
     S = ptr.shape[0] - 1
-    has_perm = perm is not None
+    ptr, perm_arg, has_perm = segment_index_args(ptr, perm)
     SEGS, BR, BC, nw = seg_tile(CONFIG[key + ("perm" if has_perm else "src")], C, E, S, has_perm)
-    ptr = ptr.contiguous()
-    perm_arg = perm.contiguous() if has_perm else ptr
     wrap_triton(kernel)[(cdiv(S, SEGS), cdiv(C, BC))](
         *tensors, ptr, perm_arg, out, S, E, C=C, HAS_PERM=has_perm, LOG=log,
         IS_F64=dtype == torch.float64, IDX64=not fits_int32(E, C), SEGS=SEGS, BLOCK_R=BR,
