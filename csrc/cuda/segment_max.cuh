@@ -17,6 +17,33 @@ namespace cuda {
 constexpr int kSegWarpsPerBlock = 8;
 constexpr int kSegUnroll = 4;
 
+// The calling lane's U rows of one round of a segment walk: positions p0 + u * R (u < U); -1
+// past hi, for an inactive lane and for a perm entry out of range.
+template <int U, typename perm_t>
+__device__ __forceinline__ void round_rows(const perm_t* __restrict__ perm, int64_t p0, int R,
+                                           int64_t hi, int64_t E, bool active,
+                                           int64_t (&rows)[U]) {
+#pragma unroll
+  for (int u = 0; u < U; ++u) {
+    const int64_t p = p0 + static_cast<int64_t>(u) * R;
+    rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
+  }
+}
+
+// round_rows, then the VEC channels at vector column cv of those rows (all U loads issued
+// before any is used).
+template <int U, typename scalar_t, int VEC, typename perm_t>
+__device__ __forceinline__ void round_load(const scalar_t* __restrict__ x,
+                                           const perm_t* __restrict__ perm, int64_t p0, int R,
+                                           int64_t hi, int64_t E, bool active, int64_t C,
+                                           int64_t cv, int64_t (&rows)[U],
+                                           Vec<scalar_t, VEC> (&vals)[U]) {
+  round_rows<U>(perm, p0, R, hi, E, active, rows);
+#pragma unroll
+  for (int u = 0; u < U; ++u)
+    if (rows[u] >= 0) vals[u] = load_vec<scalar_t, VEC>(x + rows[u] * C + cv * VEC);
+}
+
 // One segment [lo, hi) for the calling warp (lane = its lane): the loop body of
 // segment_max_kernel, also the v2 kernels' path for segments too long for a shared batch.
 template <typename scalar_t, typename perm_t, int VEC>
@@ -44,16 +71,8 @@ __device__ __forceinline__ void segment_max_one(const scalar_t* __restrict__ x,
     }
     for (int64_t p0 = lo + slot; p0 < hi; p0 += static_cast<int64_t>(R) * U) {
       int64_t rows[U];
-#pragma unroll
-      for (int u = 0; u < U; ++u) {
-        const int64_t p = p0 + static_cast<int64_t>(u) * R;
-        rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
-      }
       Vec<scalar_t, VEC> vals[U];
-#pragma unroll
-      for (int u = 0; u < U; ++u) {
-        if (rows[u] >= 0) vals[u] = load_vec<scalar_t, VEC>(x + rows[u] * C + cv * VEC);
-      }
+      round_load<U>(x, perm, p0, R, hi, E, active, C, cv, rows, vals);
 #pragma unroll
       for (int u = 0; u < U; ++u) {
         if (rows[u] >= 0) {

@@ -38,15 +38,8 @@ __global__ void __launch_bounds__(kSegWarpsPerBlock * 32)
       for (int v = 0; v < VEC; ++v) sum[v] = acc(0);
       int64_t rows[U];
       for (int64_t p0 = lo + slot; p0 < hi; p0 += static_cast<int64_t>(R) * U) {
-#pragma unroll
-        for (int u = 0; u < U; ++u) {
-          const int64_t p = p0 + static_cast<int64_t>(u) * R;
-          rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
-        }
         Vec<scalar_t, VEC> vals[U];
-#pragma unroll
-        for (int u = 0; u < U; ++u)
-          if (rows[u] >= 0) vals[u] = load_vec<scalar_t, VEC>(x + rows[u] * C + cv * VEC);
+        round_load<U>(x, perm, p0, R, hi, E, active, C, cv, rows, vals);
 #pragma unroll
         for (int u = 0; u < U; ++u)
           if (rows[u] >= 0) {

@@ -41,14 +41,7 @@ __device__ __forceinline__ void segment_softmax_one(const scalar_t* __restrict__
     for (int v = 0; v < VEC; ++v) mx[v] = -std::numeric_limits<acc>::infinity();
     // pass 1: max
     for (int64_t p0 = lo + slot; p0 < hi; p0 += step) {
-#pragma unroll
-      for (int u = 0; u < U; ++u) {
-        const int64_t p = p0 + static_cast<int64_t>(u) * R;
-        rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
-      }
-#pragma unroll
-      for (int u = 0; u < U; ++u)
-        if (rows[u] >= 0) vals[u] = load_vec<scalar_t, VEC>(x + rows[u] * C + cv * VEC);
+      round_load<U>(x, perm, p0, R, hi, E, active, C, cv, rows, vals);
 #pragma unroll
       for (int u = 0; u < U; ++u)
         if (rows[u] >= 0) {
@@ -159,11 +152,7 @@ __global__ void __launch_bounds__(kSegWarpsPerBlock * 32)
 #pragma unroll
       for (int v = 0; v < VEC; ++v) sum[v] = acc(0);
       for (int64_t p0 = lo + slot; p0 < hi; p0 += step) {
-#pragma unroll
-        for (int u = 0; u < U; ++u) {
-          const int64_t p = p0 + static_cast<int64_t>(u) * R;
-          rows[u] = (active && p < hi) ? row_of(perm, p, E) : int64_t{-1};
-        }
+        round_rows<U>(perm, p0, R, hi, E, active, rows);
 #pragma unroll
         for (int u = 0; u < U; ++u)
           if (rows[u] >= 0) {
