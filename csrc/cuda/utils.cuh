@@ -11,6 +11,7 @@
 #include <c10/util/Exception.h>
 
 #include <cuda_runtime.h>
+#include <cerrno>
 #include <cstdint>
 #include <cstdlib>
 #include <map>
@@ -60,7 +61,8 @@ inline unsigned grid_for(int64_t work, int64_t per_block, int64_t cap = (int64_t
 
 // An environment setting read as a non-negative decimal integer. `set` is false when the
 // variable is unset or empty (the caller keeps its default); `ok` is false when it is set to
-// anything else than such a number, and `text` keeps what was there for the caller's message.
+// anything else than such a number, or to one past the int64 range, and `text` keeps what was
+// there for the caller's message.
 struct EnvCount {
   bool set = false;
   bool ok = true;
@@ -75,8 +77,9 @@ inline EnvCount env_count(const char* name) {
   r.set = true;
   r.text = v;
   char* end = nullptr;
+  errno = 0;
   const long long n = std::strtoll(v, &end, 10);
-  r.ok = end != v && *end == '\0' && n >= 0;
+  r.ok = end != v && *end == '\0' && errno != ERANGE && n >= 0;
   if (r.ok) r.value = static_cast<int64_t>(n);
   return r;
 }
