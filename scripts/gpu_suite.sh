@@ -113,6 +113,11 @@ run_quality() {  # not part of "all": about 5 minutes of its own
   [ $rc -eq 0 ] || status=1
 }
 
+pack() { if [ -n "$(ls -A "$J" 2>/dev/null)" ]; then tar czf "$OUT/json.tgz" -C "$J" . && rm -rf "$J"; fi; }
+# a call stopped by `timeout` (which signals the whole process group) still packs the JSON
+# that its finished steps wrote, e.g. the quality study's jobs.jsonl for --report-only
+trap 'say "stopped by a signal: packing what is there"; pack; exit 124' TERM INT
+
 # run function $1 in the background; its exit status lands in $OUT/.$1_status
 bg() { ( status=0; "$1"; echo $status > "$OUT/.$1_status" ) & }
 # wait_bg PID NAME: wait for a background step and fold its status into ours
@@ -130,8 +135,10 @@ if [ "${PARALLEL_TESTS:-0}" = 1 ]; then
   has test && { bg run_pytest; pytest_pid=$!; }
 elif has test; then run_pytest; fi
 has test && run_selfchecks
-has memcheck && run_memcheck
+# large before memcheck: a call cut by its limit then loses the repeat of a check that has
+# passed before (memcheck, 2026-12-14), not the only GPU check of the E x C > 2^31 inputs
 has large && run_large
+has memcheck && run_memcheck
 wait_bg "$pytest_pid" pytest
 # the timed steps get the card to themselves
 if has bench || has tune; then wait_bg "$quality_pid" quality; quality_pid=; fi
@@ -164,6 +171,6 @@ if has tune; then
 fi
 if has quality && [ "${PARALLEL_TESTS:-0}" != 1 ]; then run_quality; fi
 wait_bg "$quality_pid" quality
-if [ -n "$(ls -A "$J" 2>/dev/null)" ]; then tar czf "$OUT/json.tgz" -C "$J" . && rm -rf "$J"; fi
+pack
 say "done, status $status"
 exit $status
