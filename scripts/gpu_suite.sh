@@ -167,7 +167,13 @@ if has tune; then
   say "tune: Triton segment-op tiles"
   timeout 200 python benchmarks/tune_triton_ops.py 2>&1 | tail -40 | tee -a "$LOG"
   say "tune: fused layer launch configuration"
-  timeout 240 python benchmarks/tune_fused.py --budget 200 2>&1 | tee -a "$LOG"
+  timeout 240 python benchmarks/tune_fused.py --budget 200 --out "$J" 2>&1 | tee -a "$LOG"
+  if [ -f "$J/fused_best.json" ]; then  # the training step again with the chosen setting
+    say "tune: training step with the chosen fused configuration (ESWN_FUSED_CONFIG)"
+    mkdir -p "$J/tuned"
+    ESWN_FUSED_CONFIG="$J/fused_best.json" timeout 200 python benchmarks/train_step.py \
+      --backends triton --out "$J/tuned" 2>&1 | grep -v "^{" | tee -a "$LOG"
+  fi
 fi
 if has quality && [ "${PARALLEL_TESTS:-0}" != 1 ]; then run_quality; fi
 wait_bg "$quality_pid" quality

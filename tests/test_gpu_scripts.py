@@ -15,3 +15,22 @@ def test_seg_v2_check_script_runs_on_cpu():
                        env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "cases compared, 0 failures" in r.stdout
+
+
+def test_tune_fused_settings_are_valid_configs():
+    # every point of the fused-layer sweep, and so the fused_best.json it writes, must be a
+    # configuration that ESWN_FUSED_CONFIG accepts (a typo here would surface only on the card)
+    import json
+
+    sys.path.insert(0, ROOT)
+    from benchmarks import tune_fused
+    from eswn_ops.triton import weave
+
+    for progs in (1024, 16384):
+        for warps in (1, 2, 4):
+            for br in (16, 32):
+                cfg = tune_fused.setting(progs, warps, br)
+                assert weave.config_from_json(json.dumps(cfg)) == cfg
+                assert set(cfg) == set(weave.CONFIG)
+    for wk, pk in tune_fused.KERNELS.values():
+        assert wk in weave.CONFIG and pk in weave.CONFIG

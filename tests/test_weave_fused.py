@@ -291,3 +291,30 @@ def test_supported():
     assert W.supported("transpose", DEV, torch.float64)
     assert not W.supported("mean_src", DEV, torch.float32)
     assert not W.supported("mean", DEV, torch.float16)
+
+
+@pytest.mark.parametrize("first,mode", CASES, ids=CASE_IDS)
+def test_per_kernel_warps(first, mode):
+    """Each kernel's warp count is its own (CONFIG fwd/b1/b2/node_warps): values and gradients
+    do not depend on it (on CUDA the kernels compile for each; the interpreter ignores it)."""
+    W.CONFIG.update(fwd_warps=1, b1_warps=2, b2_warps=2, node_warps=1)
+    ref, got = run_both(first, mode, torch.float32, seed=11)
+    assert_same(ref, got, torch.float32)
+
+
+def test_config_from_json(tmp_path, monkeypatch):
+    assert W.config_from_json('{"fwd_warps": 1, "b2_programs": 256}') == dict(
+        fwd_warps=1, b2_programs=256)
+    f = tmp_path / "best.json"
+    f.write_text('{"block_r": 32}')
+    assert W.config_from_json(str(f)) == {"block_r": 32}
+    bad = ['{"seg_warps": 4}', '{"fwd_warps": 3}', '{"fwd_warps": 32}', '{"block_r": 0}',
+           '{"b1_programs": 1.5}', '{"b1_programs": true}', '[1, 2]', '{"fwd_warps": ',
+           str(tmp_path / "missing.json")]
+    for text in bad:
+        with pytest.raises(ValueError, match="ESWN_FUSED_CONFIG"):
+            W.config_from_json(text)
+    # the import-time override (the autouse fixture restores CONFIG afterwards)
+    monkeypatch.setenv("ESWN_FUSED_CONFIG", str(f))
+    W._config_from_env()
+    assert W.CONFIG["block_r"] == 32

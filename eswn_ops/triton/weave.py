@@ -42,16 +42,63 @@ from torch import Tensor
 from eswn_ops.triton import _utils  # (importing it also installs the interpreter compat patch)
 from eswn_ops.triton import _weave_kernels as K
 
-__all__ = ["weave_layer", "supported", "CONFIG"]
+__all__ = ["weave_layer", "supported", "CONFIG", "config_from_json"]
 
 MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE = 0, 1, 2
 
 # Targets for the number of programs per stream (each program owns NPP consecutive nodes).
 # b2 has the largest per-program partial (the weight gradients), so it uses fewer programs.
-# seg_warps / node_warps: warps per program of the segment and node kernels, whose tiles are
-# only BR x 16 to 32 wide (benchmarks/tune_fused.py sweeps them with the program counts).
+# *_warps: warps per program of each kernel, whose tiles are only BR x 16 to 32 wide. Each
+# program walks its nodes one after another, so a kernel is bound by the latency of that walk
+# times the nodes per resident program, and the registers per program (ptxas, sm_90:
+# benchmarks/NOTES.md) decide how many programs an SM holds; benchmarks/tune_fused.py sweeps
+# every key. ESWN_FUSED_CONFIG (a JSON object, or the path of a file holding one) overrides
+# keys at import, e.g. the best configuration that tune_fused.py wrote.
 CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 512,
-          "node_programs": 4096, "block_r": 16, "seg_warps": 4, "node_warps": 4}
+          "node_programs": 4096, "block_r": 16, "fwd_warps": 4, "b1_warps": 4,
+          "b2_warps": 4, "node_warps": 4}
+
+
+def config_from_json(text: str) -> dict:
+    """The CONFIG keys of a JSON object (text, or the path of a file holding it), checked:
+    known keys only, positive ints, powers of two for block_r and the warp counts."""
+    import json
+    import os
+
+    src = text
+    if not text.lstrip().startswith("{"):
+        if not os.path.isfile(text):
+            raise ValueError(f"ESWN_FUSED_CONFIG: {text!r} is neither a JSON object nor a file")
+        with open(text) as fh:
+            src = fh.read()
+    try:
+        cfg = json.loads(src)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"ESWN_FUSED_CONFIG: not valid JSON ({exc})") from None
+    if not isinstance(cfg, dict):
+        raise ValueError("ESWN_FUSED_CONFIG: expected a JSON object of CONFIG keys")
+    for key, val in cfg.items():
+        if key not in CONFIG:
+            raise ValueError(f"ESWN_FUSED_CONFIG: unknown key {key!r} (known: {sorted(CONFIG)})")
+        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+            raise ValueError(f"ESWN_FUSED_CONFIG: {key} must be a positive int, got {val!r}")
+        pow2 = key == "block_r" or key.endswith("_warps")
+        if pow2 and val & (val - 1):
+            raise ValueError(f"ESWN_FUSED_CONFIG: {key} must be a power of two, got {val}")
+        if key.endswith("_warps") and val > 16:
+            raise ValueError(f"ESWN_FUSED_CONFIG: {key} must be at most 16, got {val}")
+    return cfg
+
+
+def _config_from_env() -> None:
+    import os
+
+    text = os.environ.get("ESWN_FUSED_CONFIG", "").strip()
+    if text:
+        CONFIG.update(config_from_json(text))
+
+
+_config_from_env()
 
 
 def supported(cross: str, device, dtype) -> bool:
@@ -177,7 +224,7 @@ class _WeaveFn(torch.autograd.Function):
             HA, ARGA, HB, ARGB, gA, gB, part, w1, b1, w2, b2,
             E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
             MODE=mode, STATS=train, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
-            num_warps=CONFIG["seg_warps"])
+            num_warps=CONFIG["fwd_warps"])
         # 3. statistics (+ running-stat update)
         stat = torch.empty((2, 2, BC), dtype=acc, device=dev)
 
@@ -252,7 +299,7 @@ class _WeaveFn(torch.autograd.Function):
             dgA, dgB, stat, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, part1, w2, b2,
             E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
             MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
-            num_warps=CONFIG["seg_warps"])
+            num_warps=CONFIG["b1_warps"])
         # 2. coefficients, dbn, dprelu
         coef = torch.empty((2, 3, BC), dtype=acc, device=dev)
         gbn = torch.empty((2, 2, COUT), dtype=dt, device=dev)
@@ -280,7 +327,7 @@ class _WeaveFn(torch.autograd.Function):
             dgA, dgB, stat, coef, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, dxa, dxb, dua, dub,
             dfoa, dfob, part2, w1, w2, b2, E, NA, NB, PA2, npp2, CE, CO, CIN, CMID, COUT,
             OFF_E, OFF_O, MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
-            num_warps=CONFIG["seg_warps"])
+            num_warps=CONFIG["b2_warps"])
         # 4. weight gradients
         gw = torch.empty((NW,), dtype=dt, device=dev)
         BLK = 64
