@@ -121,15 +121,20 @@ def main(argv=None):
     for row in rows:
         by_br[row["block_r"]] = min(by_br[row["block_r"]], row["sum_us"])
     br = min(by_br, key=by_br.get)
+    # keys shared by several kernels (node_warps / node_programs: node_fwd and fin_node) are
+    # chosen on the sum of those kernels' times
+    users = defaultdict(list)
+    for name, keys in KERNELS.items():
+        users[keys].append(name)
     best = dict(block_r=br)
-    for name, (wk, pk) in KERNELS.items():
-        cands = [row for row in rows if row["block_r"] == br and name in row["kernel_us"]]
+    for (wk, pk), names in users.items():
+        cands = [row for row in rows
+                 if row["block_r"] == br and any(n in row["kernel_us"] for n in names)]
         if not cands:
             continue
-        win = min(cands, key=lambda row: row["kernel_us"][name])
+        win = min(cands, key=lambda row: sum(row["kernel_us"].get(n, 0.0) for n in names))
         s = setting(win["programs"], win["warps"], br)
-        best.setdefault(wk, s[wk])
-        best.setdefault(pk, s[pk])
+        best[wk], best[pk] = s[wk], s[pk]
     timed = {}
     for label, cfg in (("shipped", base), ("best", dict(base, **best))):
         weave.CONFIG.clear()

@@ -34,6 +34,8 @@ cross-program reduction goes through per-program partials summed in a fixed orde
 """
 from __future__ import annotations
 
+import json
+import os
 from typing import Sequence, Tuple
 
 import torch
@@ -62,9 +64,6 @@ CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 512,
 def config_from_json(text: str) -> dict:
     """The CONFIG keys of a JSON object (text, or the path of a file holding it), checked:
     known keys only, positive ints, powers of two for block_r and the warp counts."""
-    import json
-    import os
-
     src = text
     if not text.lstrip().startswith("{"):
         if not os.path.isfile(text):
@@ -91,8 +90,6 @@ def config_from_json(text: str) -> dict:
 
 
 def _config_from_env() -> None:
-    import os
-
     text = os.environ.get("ESWN_FUSED_CONFIG", "").strip()
     if text:
         CONFIG.update(config_from_json(text))
