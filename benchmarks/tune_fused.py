@@ -3,10 +3,11 @@ on the ESWN training step and pick each kernel's best setting. GPU only.
 
     python benchmarks/tune_fused.py [--budget 200] [--out DIR]
 
-Each setting (warps per program, programs per stream, rows per tile) is applied to every
-kernel at once, one training step runs under the profiler, and each kernel's GPU time is
+Each setting (warps per program, programs per stream, nodes per step of the segment kernels,
+rows per tile) is applied to every kernel at once, one training step runs under the profiler, and each kernel's GPU time is
 recorded. The kernels run one after another on one stream and do not share a setting except
-block_r, so each kernel's warps and programs are chosen on its own time; block_r on the sum.
+block_r, so each kernel's warps, programs and nodes per step are chosen on its own time;
+block_r on the sum.
 The chosen configuration is then timed on the whole step against the shipped one, and written
 to DIR/fused_best.json (the ESWN_FUSED_CONFIG format) beside DIR/tune_fused.json (every row).
 """
@@ -28,22 +29,24 @@ from benchmarks.train_step import clustered_features  # noqa: E402
 from eswn_ops.nn import ESWN  # noqa: E402
 from eswn_ops.triton import weave  # noqa: E402
 
-# kernel name -> (warps key, programs key) of CONFIG
-KERNELS = {"seg_fwd_kernel": ("fwd_warps", "fwd_programs"),
-           "seg_b1_kernel": ("b1_warps", "b1_programs"),
-           "seg_b2_kernel": ("b2_warps", "b2_programs"),
+# kernel name -> the CONFIG keys of its own setting (warps, programs[, nodes per step])
+KERNELS = {"seg_fwd_kernel": ("fwd_warps", "fwd_programs", "fwd_nodes"),
+           "seg_b1_kernel": ("b1_warps", "b1_programs", "b1_nodes"),
+           "seg_b2_kernel": ("b2_warps", "b2_programs", "b2_nodes"),
            "node_fwd_kernel": ("node_warps", "node_programs"),
            "fin_node_kernel": ("node_warps", "node_programs")}
 
 
-def setting(progs, warps, br):
+def setting(progs, warps, br, nodes=1):
     """One point of the sweep as CONFIG keys: b2 keeps half the programs (its per-program
-    partial is the weight gradient), the node kernels at least 4096."""
+    partial is the weight gradient) and at most 2 nodes per step (ptxas: it spills beyond),
+    the node kernels at least 4096 programs."""
     cfg = dict(block_r=br)
-    for wk, pk in KERNELS.values():
-        cfg[wk] = warps
+    for keys in KERNELS.values():
+        cfg[keys[0]] = warps
     cfg.update(fwd_programs=progs, b1_programs=progs, b2_programs=max(progs // 2, 256),
-               node_programs=max(progs, 4096))
+               node_programs=max(progs, 4096), fwd_nodes=nodes, b1_nodes=nodes,
+               b2_nodes=min(nodes, 2))
     return cfg
 
 
@@ -90,25 +93,27 @@ def main(argv=None):
     base = dict(weave.CONFIG)
     rows = []
     t_start = time.time()
-    # one program per 1-16 nodes x 1-4 warps x 16/32-row tiles; ptxas (NOTES.md) says fewer
-    # warps let an SM hold more programs, so those come first; each new setting compiles the
-    # kernels again (~5-10 s), so the sweep stops at --budget s
-    grid = [(p, w, br) for br in (16, 32) for w in (1, 2, 4) for p in (1024, 4096, 16384)]
-    for progs, warps, br in grid:
+    # 1-4 nodes per step x 1-4 warps x 1024 / 4096 programs x 16/32-row tiles; ptxas
+    # (NOTES.md): fewer warps, or more nodes per step, put more node walks in flight per SM.
+    # Each new setting compiles the kernels again (~5-15 s), so the sweep stops at --budget s
+    # and the 16-row tiles (the shipped block_r) come first.
+    grid = [(p, w, br, g) for br in (16, 32) for g in (1, 2, 4) for w in (4, 2, 1)
+            for p in (1024, 4096)]
+    for progs, warps, br, nodes in grid:
         if time.time() - t_start > args.budget:
             print(f"budget of {args.budget:.0f} s spent: skipping the rest")
             break
         weave.CONFIG.clear()
-        weave.CONFIG.update(base, **setting(progs, warps, br))
+        weave.CONFIG.update(base, **setting(progs, warps, br, nodes))
         try:
             layers_only()  # compile
             torch.cuda.synchronize()
             kt = kernel_times(layers_only)
         except Exception as exc:  # a setting that does not compile or run (e.g. resources)
-            print(f"programs={progs} warps={warps} block_r={br}: {type(exc).__name__}: "
-                  f"{exc}"[:300])
+            print(f"programs={progs} warps={warps} block_r={br} nodes={nodes}: "
+                  f"{type(exc).__name__}: {exc}"[:300])
             continue
-        rows.append(dict(programs=progs, warps=warps, block_r=br, kernel_us=kt,
+        rows.append(dict(programs=progs, warps=warps, block_r=br, nodes=nodes, kernel_us=kt,
                          sum_us=sum(kt.values())))
         print(json.dumps(rows[-1]), flush=True)
     weave.CONFIG.clear()
@@ -127,14 +132,15 @@ def main(argv=None):
     for name, keys in KERNELS.items():
         users[keys].append(name)
     best = dict(block_r=br)
-    for (wk, pk), names in users.items():
+    for keys, names in users.items():
         cands = [row for row in rows
                  if row["block_r"] == br and any(n in row["kernel_us"] for n in names)]
         if not cands:
             continue
         win = min(cands, key=lambda row: sum(row["kernel_us"].get(n, 0.0) for n in names))
-        s = setting(win["programs"], win["warps"], br)
-        best[wk], best[pk] = s[wk], s[pk]
+        s = setting(win["programs"], win["warps"], br, win["nodes"])
+        for k in keys:
+            best[k] = s[k]
     timed = {}
     for label, cfg in (("shipped", base), ("best", dict(base, **best))):
         weave.CONFIG.clear()

@@ -29,8 +29,9 @@ def test_tune_fused_settings_are_valid_configs():
     for progs in (1024, 16384):
         for warps in (1, 2, 4):
             for br in (16, 32):
-                cfg = tune_fused.setting(progs, warps, br)
-                assert weave.config_from_json(json.dumps(cfg)) == cfg
-                assert set(cfg) == set(weave.CONFIG)
-    for wk, pk in tune_fused.KERNELS.values():
-        assert wk in weave.CONFIG and pk in weave.CONFIG
+                for nodes in (1, 2, 4):
+                    cfg = tune_fused.setting(progs, warps, br, nodes)
+                    assert weave.config_from_json(json.dumps(cfg)) == cfg
+                    assert set(cfg) == set(weave.CONFIG)
+    for keys in tune_fused.KERNELS.values():
+        assert all(k in weave.CONFIG for k in keys)

@@ -302,6 +302,21 @@ def test_per_kernel_warps(first, mode):
     assert_same(ref, got, torch.float32)
 
 
+@pytest.mark.parametrize("first,mode", CASES, ids=CASE_IDS)
+def test_nodes_per_step(first, mode):
+    """Several nodes per step (CONFIG fwd/b1/b2_nodes): G segments loaded as one tile, with
+    segments of different lengths in one group (a 4-row tile under the interpreter, so that
+    some segments take several steps while others are done), nodes per program rounded up to
+    a multiple of G, and the last group of a stream partly past its end."""
+    W.CONFIG.update(fwd_nodes=2, b1_nodes=4, b2_nodes=2)
+    if INTERPRET:
+        W.CONFIG["block_r"] = 4
+    ref, got = run_both(first, mode, torch.float32, seed=13, N=9, M=7, p=0.6)
+    assert_same(ref, got, torch.float32)
+    ref, got = run_both(first, mode, torch.float64, seed=14, N=9, M=7, p=0.6)
+    assert_same(ref, got, torch.float64)
+
+
 def test_config_from_json(tmp_path, monkeypatch):
     assert W.config_from_json('{"fwd_warps": 1, "b2_programs": 256}') == dict(
         fwd_warps=1, b2_programs=256)
@@ -310,6 +325,7 @@ def test_config_from_json(tmp_path, monkeypatch):
     assert W.config_from_json(str(f)) == {"block_r": 32}
     bad = ['{"seg_warps": 4}', '{"fwd_warps": 3}', '{"fwd_warps": 32}', '{"block_r": 0}',
            '{"b1_programs": 1.5}', '{"b1_programs": true}', '[1, 2]', '{"fwd_warps": ',
+           '{"fwd_nodes": 3}', '{"b2_nodes": 128}',
            str(tmp_path / "missing.json")]
     for text in bad:
         with pytest.raises(ValueError, match="ESWN_FUSED_CONFIG"):

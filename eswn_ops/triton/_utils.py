@@ -151,21 +151,24 @@ def seg_rows(perm_ptr, pos, end, E, HAS_PERM: tl.constexpr):
 
 
 @triton.jit
-def argmax_merge(v, valid, pos, best, bnan, bpos):
-    """Merge a (BLOCK_R, BLOCK_C) tile ``v`` (positions ``pos`` (BLOCK_R,), mask ``valid``)
-    into the running (best value, best-is-NaN, best position) of each channel.
+def argmax_merge(v, valid, pos, best, bnan, bpos, AXIS: tl.constexpr):
+    """Merge a tile ``v`` (row axis AXIS; positions ``pos``, broadcastable to v; mask
+    ``valid``) into the running (best value, best-is-NaN, best position) of each channel, the
+    state having v's shape without AXIS: (BLOCK_R, BLOCK_C) tiles with AXIS = 0, or
+    (SEGS, BLOCK_R, BLOCK_C) tiles of several segments with AXIS = 1.
 
     Order rule: NaN > +inf > ... > -inf; ties (and NaN vs NaN) go to the smaller position,
     i.e. the first in segment order. bpos < 0 means "nothing seen yet".
     """
     isn = (v != v) & valid
     key = tl.where(valid, tl.where(isn, float("inf"), v), float("-inf"))
-    tnan = tl.max(isn.to(tl.int32), axis=0)
-    tbest = tl.max(key, axis=0)
-    hit = valid & (key == tbest[None, :]) & (isn.to(tl.int32) == tnan[None, :])
+    tnan = tl.max(isn.to(tl.int32), axis=AXIS)
+    tbest = tl.max(key, axis=AXIS)
+    hit = (valid & (key == tl.expand_dims(tbest, AXIS))
+           & (isn.to(tl.int32) == tl.expand_dims(tnan, AXIS)))
     big = 0x7FFFFFFFFFFFFFFF
-    pos2 = pos[:, None].to(tl.int64) + tl.zeros_like(v).to(tl.int64)
-    tpos = tl.min(tl.where(hit, pos2, big), axis=0)
+    pos2 = pos.to(tl.int64) + tl.zeros_like(v).to(tl.int64)
+    tpos = tl.min(tl.where(hit, pos2, big), axis=AXIS)
     found = tpos != big
     take = found & ((bpos < 0) | ((tnan > 0) & (bnan == 0))
                     | ((bnan == 0) & (tnan == 0) & (tbest > best)))

@@ -13,7 +13,12 @@ P2 = W2o f (node kernel, gathered per edge), the own part's projections and W2h 
 segment program of that node). Per edge only the x1 (and, for transpose, x2) matvecs remain.
 
 Every program owns NPP consecutive nodes of one stream (programs [0, PA) stream A, the rest
-stream B), walks them in order and their rows in segment order, BLOCK_R rows at a time. All
+stream B) and walks them in order, G nodes at a time in the segment kernels: one step loads
+rows t .. t + BR - 1 of each of the G segments as one (G * BR)-row tile (segment order inside
+each node), so a program has G node walks in flight instead of one. The segment kernels are
+latency bound (a node's walk is a chain of dependent loads: ptr, perm, the other node's
+index, its projections; benchmarks/NOTES.md), so G multiplies the loads in flight per
+program, at the price of registers (ptxas: NOTES.md); G = 1 is the node-by-node walk. All
 reductions across programs go through per-program partial buffers reduced in a fixed order
 by a second kernel: no atomics, results bit-identical run to run.
 """
@@ -54,6 +59,66 @@ def _node_range(pl, i, NPP, S, ptr_p, E):
     start, end = seg_bounds(ptr_p, nd, E)
     end = tl.where(valid, end, start)
     return nd, valid, start, end
+
+
+@triton.jit
+def _group_range(pl, i, NPP, S, ptr_p, E, G: tl.constexpr):
+    """Nodes pl * NPP + i + g (g < G) of program pl, (G,): index (clamped), validity and
+    [start, end), clamped to [0, E] (a bad ptr never reads out of bounds)."""
+    node = pl * NPP + i + tl.arange(0, G)
+    valid = node < S
+    nd = tl.minimum(node, S - 1).to(tl.int64)
+    start = tl.load(ptr_p + nd).to(tl.int64)
+    end = tl.load(ptr_p + nd + 1).to(tl.int64)
+    start = tl.minimum(tl.maximum(start, 0), E)
+    end = tl.minimum(tl.maximum(end, start), E)
+    end = tl.where(valid, end, start)
+    return nd, valid, start, end
+
+
+@triton.jit
+def _group_rows(perm_p, start, end, t, E, HAS_PERM: tl.constexpr, G: tl.constexpr,
+                BR: tl.constexpr):
+    """Positions start[g] + t + r (r < BR) of the group's segments: (pos, pm) as (G, BR)
+    tiles, and the rows and mask flattened to (G * BR,) in node order (rows outside [0, E)
+    masked, as seg_rows)."""
+    pos2 = start[:, None] + t + tl.arange(0, BR)[None, :]
+    pos = tl.reshape(pos2, (G * BR,))
+    end_r = tl.reshape(tl.broadcast_to(end[:, None], (G, BR)), (G * BR,))
+    row, pm = seg_rows(perm_p, pos, end_r, E, HAS_PERM)
+    return pos2, tl.reshape(pm, (G, BR)), row, pm
+
+
+@triton.jit
+def _rows_of(t, G: tl.constexpr, BR: tl.constexpr, BV: tl.constexpr):
+    """(G, BV) per-node values repeated for each of the node's BR rows: (G * BR, BV)."""
+    return tl.reshape(tl.broadcast_to(t[:, None, :], (G, BR, BV)), (G * BR, BV))
+
+
+@triton.jit
+def _per_node(t, G: tl.constexpr, BR: tl.constexpr, BV: tl.constexpr):
+    """Sum of a (G * BR, BV) tile over each node's rows: (G, BV)."""
+    return tl.sum(tl.reshape(t, (G, BR, BV)), axis=1)
+
+
+# Per-node matvecs in registers: (G, C, C) products, fewer registers than a tl.dot over the
+# tile's rows (ptxas, benchmarks/NOTES.md), whose operands each thread holds replicated.
+@triton.jit
+def _matvec(w, f):
+    """Per node g: w (R, K) @ f[g] (K,) -> (G, R)."""
+    return tl.sum(w[None, :, :] * f[:, None, :], axis=2)
+
+
+@triton.jit
+def _vecmat(w, f):
+    """Per node g: f[g] (R,) @ w (R, K) -> (G, K)."""
+    return tl.sum(w[None, :, :] * f[:, :, None], axis=1)
+
+
+@triton.jit
+def _outer_sum(a, b):
+    """sum over nodes g of a[g] (R,) outer b[g] (K,) -> (R, K)."""
+    return tl.sum(a[:, :, None] * b[:, None, :], axis=0)
 
 
 # ------------------------------------------------------------------------------------------
@@ -158,12 +223,13 @@ def _load_rows(x_p, oth_p, F_oth_p, row, pm, ke, kem, ko, kom, CE, CO,
 @triton.jit
 def _edge_proj(x1_p, x2_p, oth_p, P_p, row, pm, ke, kem, ko, kom, cv, cvm, CE, CO, NP, weT, woT,
                c, IS_F64: tl.constexpr, MODE: tl.constexpr, ACC: tl.constexpr):
-    """(BR, BV) tile of one linear layer over z: x1[row] @ weT + c, plus x2[row] @ woT (MODE 2,
-    the other part is edge level) or the other node's projection P[oth[row], cv] (MODE 0/1,
-    NP columns). Rows and columns outside pm / cvm read 0."""
+    """(R, BV) tile of one linear layer over z: x1[row] @ weT + c (c: each row's node terms,
+    (R, BV)), plus x2[row] @ woT (MODE 2, the other part is edge level) or the other node's
+    projection P[oth[row], cv] (MODE 0/1, NP columns). Rows and columns outside pm / cvm
+    read 0."""
     x = tl.load(x1_p + row[:, None] * CE + ke[None, :], mask=pm[:, None] & kem[None, :],
                 other=0.0).to(ACC)
-    y = _mm(x, weT, IS_F64) + c[None, :]
+    y = _mm(x, weT, IS_F64) + c
     if MODE == 2:
         x2 = tl.load(x2_p + row[:, None] * CO + ko[None, :], mask=pm[:, None] & kom[None, :],
                      other=0.0).to(ACC)
@@ -179,12 +245,28 @@ def _edge_proj(x1_p, x2_p, oth_p, P_p, row, pm, ke, kem, ko, kom, cv, cvm, CE, C
 # forward 2: segment kernel (h = segment max of phi1(z), arg; v = phi2; BN partial stats)
 # ------------------------------------------------------------------------------------------
 @triton.jit
+def _stats_merge(v, vm, pm, cnt, mean, m2, ACC: tl.constexpr):
+    """Merge a tile's per-channel mean / M2 (rows pm) into the program's running ones (Chan
+    et al.): numerically stable and in a fixed order."""
+    nt = tl.sum(pm.to(ACC), axis=0)
+    mt = tl.sum(tl.where(vm, v, 0.0), axis=0) / tl.maximum(nt, 1.0)
+    d = tl.where(vm, v - mt[None, :], 0.0)
+    m2t = tl.sum(d * d, axis=0)
+    ntot = cnt + nt
+    delta = mt - mean
+    frac = nt / tl.maximum(ntot, 1.0)
+    mean = mean + delta * frac
+    m2 = m2 + m2t + delta * delta * cnt * frac
+    return ntot, mean, m2
+
+
+@triton.jit
 def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_p, P2_p,
                   H_p, ARG_p, v_p, part_p, w1_p, b1_p, w2_p, b2_p,
                   NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
                   HAS_PERM: tl.constexpr, MODE: tl.constexpr, STATS: tl.constexpr,
-                  IS_F64: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr,
-                  BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
+                  IS_F64: tl.constexpr, G: tl.constexpr, BR: tl.constexpr,
+                  BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
     ke, kem, ko, kom, cmv, cmm, cc, ccm = _channels(CE, CO, CMID, COUT, BE, BO, BM, BC)
@@ -205,52 +287,45 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
     cnt = tl.zeros([BC], ACC)
     mean = tl.zeros([BC], ACC)
     m2 = tl.zeros([BC], ACC)
-    for i in range(0, NPP):
-        nd, valid, start, end = _node_range(pl, i, NPP, S, ptr_p, E)
-        c1 = b1
-        c2 = b2
+    for i in range(0, NPP, G):
+        nd, valid, start, end = _group_range(pl, i, NPP, S, ptr_p, E, G)
+        steps = tl.max(end - start, axis=0)
+        c1 = tl.zeros([G, BM], ACC) + b1[None, :]
+        c2 = tl.zeros([G, BC], ACC) + b2[None, :]
         if MODE == 0:
-            f = tl.load(F_own_p + nd * CO + ko, mask=kom, other=0.0).to(ACC)
-            c1 = c1 + tl.sum(w1n * f[None, :], axis=1)
-            c2 = c2 + tl.sum(w2n * f[None, :], axis=1)
-        # pass 1: running argmax of y1 = W1 z + b1 over the segment
-        best = tl.full([BM], float("-inf"), ACC)
-        bnan = tl.zeros([BM], tl.int32)
-        bpos = tl.full([BM], -1, tl.int64)
-        for p in range(start, end, BR):
-            pos = p + tl.arange(0, BR)
-            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+            f = tl.load(F_own_p + nd[:, None] * CO + ko[None, :], mask=kom[None, :],
+                        other=0.0).to(ACC)                        # (G, BO)
+            c1 += _matvec(w1n, f)
+            c2 += _matvec(w2n, f)
+        c1r = _rows_of(c1, G, BR, BM)
+        # pass 1: running argmax of y1 = W1 z + b1 over each segment
+        best = tl.full([G, BM], float("-inf"), ACC)
+        bnan = tl.zeros([G, BM], tl.int32)
+        bpos = tl.full([G, BM], -1, tl.int64)
+        for t in range(0, steps, BR):
+            pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
             y = _edge_proj(x1_p, x2_p, oth_p, P1_p, row, pm, ke, kem, ko, kom, cmv, cmm, CE,
-                           CO, CMID, w1eT, w1oT, c1, IS_F64, MODE, ACC)
-            best, bnan, bpos = argmax_merge(y, pm[:, None] & cmm[None, :], pos, best, bnan,
-                                            bpos)
+                           CO, CMID, w1eT, w1oT, c1r, IS_F64, MODE, ACC)
+            best, bnan, bpos = argmax_merge(tl.reshape(y, (G, BR, BM)),
+                                            pm2[:, :, None] & cmm[None, None, :],
+                                            pos2[:, :, None], best, bnan, bpos, 1)
         has = bpos >= 0
         h = tl.where(has, tl.where(bnan > 0, float("nan"), best), 0.0)
-        tl.store(H_p + nd * CMID + cmv, h.to(H_p.dtype.element_ty), mask=cmm & valid)
-        tl.store(ARG_p + nd * CMID + cmv, tl.where(has, bpos, -1).to(tl.int32),
-                 mask=cmm & valid)
-        hq = tl.sum(w2h * h[None, :], axis=1) + c2
+        om = valid[:, None] & cmm[None, :]
+        off = nd[:, None] * CMID + cmv[None, :]
+        tl.store(H_p + off, h.to(H_p.dtype.element_ty), mask=om)
+        tl.store(ARG_p + off, tl.where(has, bpos, -1).to(tl.int32), mask=om)
+        hqr = _rows_of(_matvec(w2h, h) + c2, G, BR, BC)
         # pass 2 (rows cache-hot): v = W2 [z, h] + b2, BN partial statistics
-        for p in range(start, end, BR):
-            pos = p + tl.arange(0, BR)
-            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+        for t in range(0, steps, BR):
+            pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
             v = _edge_proj(x1_p, x2_p, oth_p, P2_p, row, pm, ke, kem, ko, kom, cc, ccm, CE,
-                           CO, COUT, w2eT, w2oT, hq, IS_F64, MODE, ACC)
+                           CO, COUT, w2eT, w2oT, hqr, IS_F64, MODE, ACC)
             vm = pm[:, None] & ccm[None, :]
             tl.store(v_p + row[:, None] * COUT + cc[None, :], v.to(v_p.dtype.element_ty),
                      mask=vm)
             if STATS:
-                # tile mean / M2, merged into the program's running ones (Chan et al.)
-                nt = tl.sum(pm.to(ACC), axis=0)
-                mt = tl.sum(tl.where(vm, v, 0.0), axis=0) / tl.maximum(nt, 1.0)
-                d = tl.where(vm, v - mt[None, :], 0.0)
-                m2t = tl.sum(d * d, axis=0)
-                ntot = cnt + nt
-                delta = mt - mean
-                frac = nt / tl.maximum(ntot, 1.0)
-                mean = mean + delta * frac
-                m2 = m2 + m2t + delta * delta * cnt * frac
-                cnt = ntot
+                cnt, mean, m2 = _stats_merge(v, vm, pm, cnt, mean, m2, ACC)
     if STATS:
         base = part_p + prow * 3 * BC
         tl.store(base + cc, cnt)
@@ -263,19 +338,19 @@ def seg_fwd_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p,
                    P1A_p, P2A_p, P1B_p, P2B_p, HA_p, ARGA_p, HB_p, ARGB_p, ga_p, gb_p, part_p,
                    w1_p, b1_p, w2_p, b2_p, E, NA, NB, PA, NPP, CE, CO, CIN, CMID, COUT,
                    OFF_E, OFF_O, MODE: tl.constexpr, STATS: tl.constexpr,
-                   IS_F64: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr,
+                   IS_F64: tl.constexpr, G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr,
                    BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
     pid = tl.program_id(0)
     if pid < PA:
         _seg_fwd_body(pid, pid, NA, E, x1a_p, x1b_p, dst_p, ptr_a, ptr_a, FA_p, P1B_p, P2B_p,
                       HA_p, ARGA_p, ga_p, part_p, w1_p, b1_p, w2_p, b2_p,
                       NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-                      False, MODE, STATS, IS_F64, BR, BE, BO, BM, BC)
+                      False, MODE, STATS, IS_F64, G, BR, BE, BO, BM, BC)
     else:
         _seg_fwd_body(pid - PA, pid, NB, E, x1b_p, x1a_p, src_p, ptr_b, perm_b, FB_p,
                       P1A_p, P2A_p, HB_p, ARGB_p, gb_p, part_p, w1_p, b1_p, w2_p, b2_p,
                       NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-                      True, MODE, STATS, IS_F64, BR, BE, BO, BM, BC)
+                      True, MODE, STATS, IS_F64, G, BR, BE, BO, BM, BC)
 
 
 # ------------------------------------------------------------------------------------------
@@ -387,7 +462,8 @@ def bn_apply_kernel(ga_p, gb_p, stat_p, bnwa_p, bnba_p, bnwb_p, bnbb_p, pw_p, E,
 # ------------------------------------------------------------------------------------------
 @triton.jit
 def _recompute_v(x, u, w2eT, w2oT, hq, IS_F64: tl.constexpr):
-    return _mm(x, w2eT, IS_F64) + _mm(u, w2oT, IS_F64) + hq[None, :]
+    """v = W2 [z, h] + b2 of a tile, hq (R, COUT) holding each row's node terms."""
+    return _mm(x, w2eT, IS_F64) + _mm(u, w2oT, IS_F64) + hq
 
 
 @triton.jit
@@ -413,7 +489,7 @@ def _seg_b1_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
                  stat_p, bnw_p, bnb_p, pw_p, ND_p, part_p, w2_p, b2_p,
                  NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
                  HAS_PERM: tl.constexpr, MODE: tl.constexpr, IS_F64: tl.constexpr,
-                 BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
+                 G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
                  BC: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
@@ -432,29 +508,34 @@ def _seg_b1_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
     psd = tl.zeros([BC], ACC)
     psdv = tl.zeros([BC], ACC)
     ppr = tl.zeros([BC], ACC)
-    for i in range(0, NPP):
-        nd, valid, start, end = _node_range(pl, i, NPP, S, ptr_p, E)
-        h = tl.load(H_p + nd * CMID + cmv, mask=cmm, other=0.0).to(ACC)
-        hq = tl.sum(w2h * h[None, :], axis=1) + b2
+    for i in range(0, NPP, G):
+        nd, valid, start, end = _group_range(pl, i, NPP, S, ptr_p, E, G)
+        steps = tl.max(end - start, axis=0)
+        h = tl.load(H_p + nd[:, None] * CMID + cmv[None, :], mask=cmm[None, :],
+                    other=0.0).to(ACC)                            # (G, BM)
+        hq = _matvec(w2h, h) + b2[None, :]
         if MODE == 0:
-            f = tl.load(F_own_p + nd * CO + ko, mask=kom, other=0.0).to(ACC)
-            hq += tl.sum(w2n * f[None, :], axis=1)
-        sd = tl.zeros([BC], ACC)
-        sv = tl.zeros([BC], ACC)
-        for p in range(start, end, BR):
-            pos = p + tl.arange(0, BR)
-            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+            f = tl.load(F_own_p + nd[:, None] * CO + ko[None, :], mask=kom[None, :],
+                        other=0.0).to(ACC)
+            hq += _matvec(w2n, f)
+        hqr = _rows_of(hq, G, BR, BC)
+        sd = tl.zeros([G, BC], ACC)
+        sv = tl.zeros([G, BC], ACC)
+        for t in range(0, steps, BR):
+            pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
             x, u, vm, vh, o, dg, do = _bn_prelu_back(x1_p, oth_p, F_oth_p, dg_p, row, pm, ke,
                                                      kem, ko, kom, cc, ccm, CE, CO, COUT,
-                                                     w2eT, w2oT, hq, mu, inv, bw, bb, a,
+                                                     w2eT, w2oT, hqr, mu, inv, bw, bb, a,
                                                      IS_F64, MODE, ACC)
-            sd += tl.sum(do, axis=0)
-            sv += tl.sum(vh, axis=0)
+            sd += _per_node(do, G, BR, BC)
+            sv += _per_node(vh, G, BR, BC)
             psdv += tl.sum(do * vh, axis=0)
             ppr += tl.sum(tl.where(o > 0, 0.0, o * dg), axis=0)  # dg = 0 off the rows
-        tl.store(ND_p + nd * 2 * BC + cc, sd, mask=valid & (cc < BC))
-        tl.store(ND_p + nd * 2 * BC + BC + cc, sv, mask=valid & (cc < BC))
-        psd += sd
+        nm = valid[:, None] & (cc[None, :] < BC)
+        off = nd[:, None] * 2 * BC + cc[None, :]
+        tl.store(ND_p + off, sd, mask=nm)
+        tl.store(ND_p + off + BC, sv, mask=nm)
+        psd += tl.sum(sd, axis=0)
     base = part_p + prow * 3 * BC
     tl.store(base + cc, psd)
     tl.store(base + BC + cc, psdv)
@@ -467,19 +548,19 @@ def seg_b1_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, 
                   dga_p, dgb_p, stat_p, bnwa_p, bnba_p, bnwb_p, bnbb_p, pw_p, NDA_p, NDB_p,
                   part_p, w2_p, b2_p, E, NA, NB, PA, NPP, CE, CO, CIN, CMID, COUT,
                   OFF_E, OFF_O, MODE: tl.constexpr, IS_F64: tl.constexpr,
-                  BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
+                  G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
                   BC: tl.constexpr):
     pid = tl.program_id(0)
     if pid < PA:
         _seg_b1_body(pid, pid, NA, E, x1a_p, dst_p, ptr_a, ptr_a, FA_p,
                      UA_p, HA_p, dga_p, stat_p, bnwa_p, bnba_p,
                      pw_p, NDA_p, part_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT,
-                     OFF_E, OFF_O, False, MODE, IS_F64, BR, BE, BO, BM, BC)
+                     OFF_E, OFF_O, False, MODE, IS_F64, G, BR, BE, BO, BM, BC)
     else:
         _seg_b1_body(pid - PA, pid, NB, E, x1b_p, src_p, ptr_b, perm_b, FB_p,
                      UB_p, HB_p, dgb_p, stat_p + 2 * BC, bnwb_p,
                      bnbb_p, pw_p, NDB_p, part_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT,
-                     OFF_E, OFF_O, True, MODE, IS_F64, BR, BE, BO, BM, BC)
+                     OFF_E, OFF_O, True, MODE, IS_F64, G, BR, BE, BO, BM, BC)
 
 
 # ------------------------------------------------------------------------------------------
@@ -550,7 +631,7 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
                  dg_p, stat_p, coef_p, bnw_p, bnb_p, pw_p, ND_p, dx_p, du_p, dfo_p, part_p,
                  w1_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
                  HAS_PERM: tl.constexpr, MODE: tl.constexpr, IS_F64: tl.constexpr,
-                 BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
+                 G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
                  BC: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
@@ -583,39 +664,48 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
     gw2n = tl.zeros([BC, BO], ACC)
     gb1 = tl.zeros([BM], ACC)
     gb2 = tl.zeros([BC], ACC)
-    for i in range(0, NPP):
-        nd, valid, start, end = _node_range(pl, i, NPP, S, ptr_p, E)
-        h = tl.load(H_p + nd * CMID + cmv, mask=cmm, other=0.0).to(ACC)
-        ap = tl.load(ARG_p + nd * CMID + cmv, mask=cmm, other=-1).to(tl.int64)
-        ap = tl.where(valid, ap, -1)
-        hq = tl.sum(w2h * h[None, :], axis=1) + b2
+    for i in range(0, NPP, G):
+        nd, valid, start, end = _group_range(pl, i, NPP, S, ptr_p, E, G)
+        steps = tl.max(end - start, axis=0)
+        noff = nd[:, None] * CMID + cmv[None, :]
+        h = tl.load(H_p + noff, mask=cmm[None, :], other=0.0).to(ACC)       # (G, BM)
+        ap = tl.load(ARG_p + noff, mask=cmm[None, :], other=-1).to(tl.int64)
+        ap = tl.where(valid[:, None], ap, -1)
+        hq = _matvec(w2h, h) + b2[None, :]
         if MODE == 0:
-            f = tl.load(F_own_p + nd * CO + ko, mask=kom, other=0.0).to(ACC)
-            hq += tl.sum(w2n * f[None, :], axis=1)
-        sd = tl.load(ND_p + nd * 2 * BC + cc)
-        sv = tl.load(ND_p + nd * 2 * BC + BC + cc)
+            f = tl.load(F_own_p + nd[:, None] * CO + ko[None, :], mask=kom[None, :],
+                        other=0.0).to(ACC)
+            hq += _matvec(w2n, f)
+        doff = nd[:, None] * 2 * BC + cc[None, :]
+        sd = tl.load(ND_p + doff)
+        sv = tl.load(ND_p + doff + BC)
         cnt = (end - start).to(ACC)
         # sum over the segment of dv = k (do - mean(do) - vhat mean(do vhat))
-        sn = tl.where(ccm & valid, kk * (sd - cnt * am - sv * bm), 0.0)
-        dh = tl.where(ap >= 0, tl.sum(w2h * sn[:, None], axis=0), 0.0)
-        gw2h += sn[:, None] * h[None, :]
-        gb2 += sn
-        gb1 += dh
+        sn = tl.where(ccm[None, :] & valid[:, None],
+                      kk[None, :] * (sd - cnt[:, None] * am[None, :] - sv * bm[None, :]), 0.0)
+        dh = tl.where(ap >= 0, _vecmat(w2h, sn), 0.0)                        # (G, BM)
+        gw2h += _outer_sum(sn, h)
+        gb2 += tl.sum(sn, axis=0)
+        gb1 += tl.sum(dh, axis=0)
         if MODE == 0:
-            gw1n += dh[:, None] * f[None, :]
-            gw2n += sn[:, None] * f[None, :]
-            dfo = tl.sum(w1n * dh[:, None], axis=0) + tl.sum(w2n * sn[:, None], axis=0)
-            tl.store(dfo_p + nd * CO + ko, dfo.to(dfo_p.dtype.element_ty), mask=kom & valid)
-        for p in range(start, end, BR):
-            pos = p + tl.arange(0, BR)
-            row, pm = seg_rows(perm_p, pos, end, E, HAS_PERM)
+            gw1n += _outer_sum(dh, f)
+            gw2n += _outer_sum(sn, f)
+            dfo = _vecmat(w1n, dh) + _vecmat(w2n, sn)
+            tl.store(dfo_p + nd[:, None] * CO + ko[None, :], dfo.to(dfo_p.dtype.element_ty),
+                     mask=kom[None, :] & valid[:, None])
+        hqr = _rows_of(hq, G, BR, BC)
+        apr = _rows_of(ap, G, BR, BM)
+        dhr = _rows_of(dh, G, BR, BM)
+        for t in range(0, steps, BR):
+            pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
+            pos = tl.reshape(pos2, (G * BR,))
             x, u, vm, vh, o, dg, do = _bn_prelu_back(x1_p, oth_p, F_oth_p, dg_p, row, pm, ke,
                                                      kem, ko, kom, cc, ccm, CE, CO, COUT,
-                                                     w2eT, w2oT, hq, mu, inv, bw, bb, a,
+                                                     w2eT, w2oT, hqr, mu, inv, bw, bb, a,
                                                      IS_F64, MODE, ACC)
             dv = tl.where(vm, kk[None, :] * (do - am[None, :] - vh * bm[None, :]), 0.0)
-            hit = (pos[:, None] == ap[None, :]) & pm[:, None]
-            dy1 = tl.where(hit, dh[None, :], 0.0)
+            hit = (pos[:, None] == apr) & pm[:, None]
+            dy1 = tl.where(hit, dhr, 0.0)
             dx = _mm(dv, w2e, IS_F64) + _mm(dy1, w1e, IS_F64)
             du = _mm(dv, w2o, IS_F64) + _mm(dy1, w1o, IS_F64)
             tl.store(dx_p + row[:, None] * CE + ke[None, :], dx.to(dx_p.dtype.element_ty),
@@ -649,7 +739,7 @@ def seg_b2_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, 
                   HB_p, ARGB_p, dga_p, dgb_p, stat_p, coef_p, bnwa_p, bnba_p, bnwb_p, bnbb_p,
                   pw_p, NDA_p, NDB_p, dxa_p, dxb_p, dua_p, dub_p, dfoa_p, dfob_p, part_p,
                   w1_p, w2_p, b2_p, E, NA, NB, PA, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-                  MODE: tl.constexpr, IS_F64: tl.constexpr, BR: tl.constexpr,
+                  MODE: tl.constexpr, IS_F64: tl.constexpr, G: tl.constexpr, BR: tl.constexpr,
                   BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
     pid = tl.program_id(0)
     if pid < PA:
@@ -657,13 +747,13 @@ def seg_b2_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, 
                      UA_p, HA_p, ARGA_p, dga_p, stat_p, coef_p,
                      bnwa_p, bnba_p, pw_p, NDA_p, dxa_p, dua_p, dfoa_p, part_p, w1_p, w2_p,
                      b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-                     False, MODE, IS_F64, BR, BE, BO, BM, BC)
+                     False, MODE, IS_F64, G, BR, BE, BO, BM, BC)
     else:
         _seg_b2_body(pid - PA, pid, NB, E, x1b_p, src_p, ptr_b, perm_b, FB_p,
                      UB_p, HB_p, ARGB_p, dgb_p, stat_p + 2 * BC,
                      coef_p + 3 * BC, bnwb_p, bnbb_p, pw_p, NDB_p, dxb_p, dub_p, dfob_p,
                      part_p, w1_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-                     True, MODE, IS_F64, BR, BE, BO, BM, BC)
+                     True, MODE, IS_F64, G, BR, BE, BO, BM, BC)
 
 
 # ------------------------------------------------------------------------------------------

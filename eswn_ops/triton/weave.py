@@ -56,14 +56,17 @@ MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE = 0, 1, 2
 # benchmarks/NOTES.md) decide how many programs an SM holds; benchmarks/tune_fused.py sweeps
 # every key. ESWN_FUSED_CONFIG (a JSON object, or the path of a file holding one) overrides
 # keys at import, e.g. the best configuration that tune_fused.py wrote.
+# *_nodes: nodes per step of a segment kernel (G in _weave_kernels), each step loading the
+# next BR rows of G segments as one tile so that G node walks are in flight per program.
 CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 512,
           "node_programs": 4096, "block_r": 16, "fwd_warps": 4, "b1_warps": 4,
-          "b2_warps": 4, "node_warps": 4}
+          "b2_warps": 4, "node_warps": 4, "fwd_nodes": 1, "b1_nodes": 1, "b2_nodes": 1}
 
 
 def config_from_json(text: str) -> dict:
     """The CONFIG keys of a JSON object (text, or the path of a file holding it), checked:
-    known keys only, positive ints, powers of two for block_r and the warp counts."""
+    known keys only, positive ints, powers of two for block_r, the warp counts and the nodes
+    per step."""
     src = text
     if not text.lstrip().startswith("{"):
         if not os.path.isfile(text):
@@ -81,11 +84,13 @@ def config_from_json(text: str) -> dict:
             raise ValueError(f"ESWN_FUSED_CONFIG: unknown key {key!r} (known: {sorted(CONFIG)})")
         if isinstance(val, bool) or not isinstance(val, int) or val < 1:
             raise ValueError(f"ESWN_FUSED_CONFIG: {key} must be a positive int, got {val!r}")
-        pow2 = key == "block_r" or key.endswith("_warps")
+        pow2 = key == "block_r" or key.endswith("_warps") or key.endswith("_nodes")
         if pow2 and val & (val - 1):
             raise ValueError(f"ESWN_FUSED_CONFIG: {key} must be a power of two, got {val}")
         if key.endswith("_warps") and val > 16:
             raise ValueError(f"ESWN_FUSED_CONFIG: {key} must be at most 16, got {val}")
+        if key.endswith("_nodes") and val > 64:
+            raise ValueError(f"ESWN_FUSED_CONFIG: {key} must be at most 64, got {val}")
     return cfg
 
 
@@ -114,8 +119,11 @@ def _pow2(c: int) -> int:
     return max(16, _utils.pow2(max(int(c), 1)))
 
 
-def _npp(n: int, target: int) -> int:
-    return max(1, -(-n // max(1, target)))
+def _npp(n: int, target: int, group: int = 1) -> int:
+    """Nodes per program for about ``target`` programs over n nodes, a multiple of the
+    kernel's nodes per step ``group`` (a program's steps never reach its neighbour's nodes)."""
+    npp = max(1, -(-n // max(1, target)))
+    return -(-npp // group) * group
 
 
 def _bn_flags(bn_a, bn_b, update_stats: bool):
@@ -213,14 +221,15 @@ class _WeaveFn(torch.autograd.Function):
         HB = torch.empty((NB, CMID), dtype=dt, device=dev)
         ARGA = torch.empty((NA, CMID), dtype=torch.int32, device=dev)
         ARGB = torch.empty((NB, CMID), dtype=torch.int32, device=dev)
-        npp = _npp(max(NA, NB), CONFIG["fwd_programs"])
+        G = CONFIG["fwd_nodes"]
+        npp = _npp(max(NA, NB), CONFIG["fwd_programs"], G)
         PA, PB = -(-NA // npp), -(-NB // npp)
         part = torch.empty((PA + PB, 3, BC), dtype=acc, device=dev)
         K.seg_fwd_kernel[(PA + PB,)](
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, P1A, P2A, P1B, P2B,
             HA, ARGA, HB, ARGB, gA, gB, part, w1, b1, w2, b2,
             E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-            MODE=mode, STATS=train, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
+            MODE=mode, STATS=train, IS_F64=f64, G=G, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
             num_warps=CONFIG["fwd_warps"])
         # 3. statistics (+ running-stat update)
         stat = torch.empty((2, 2, BC), dtype=acc, device=dev)
@@ -286,7 +295,8 @@ class _WeaveFn(torch.autograd.Function):
         dgA = torch.zeros((E, COUT), dtype=dt, device=dev) if dgA is None else dgA.contiguous()
         dgB = torch.zeros((E, COUT), dtype=dt, device=dev) if dgB is None else dgB.contiguous()
         # 1. BN / PReLU backward statistics
-        npp = _npp(max(NA, NB), CONFIG["b1_programs"])
+        G = CONFIG["b1_nodes"]
+        npp = _npp(max(NA, NB), CONFIG["b1_programs"], G)
         PA, PB = -(-NA // npp), -(-NB // npp)
         NDA = torch.empty((NA, 2, BC), dtype=acc, device=dev)
         NDB = torch.empty((NB, 2, BC), dtype=acc, device=dev)
@@ -295,7 +305,7 @@ class _WeaveFn(torch.autograd.Function):
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, UA, UB, HA, HB,
             dgA, dgB, stat, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, part1, w2, b2,
             E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-            MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
+            MODE=mode, IS_F64=f64, G=G, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
             num_warps=CONFIG["b1_warps"])
         # 2. coefficients, dbn, dprelu
         coef = torch.empty((2, 3, BC), dtype=acc, device=dev)
@@ -304,7 +314,8 @@ class _WeaveFn(torch.autograd.Function):
         K.bn_bwd_kernel[(1,)](part1, PA, PB, stat, bnaw, bnbw, coef, gbn, gpw, row_ptr, col_ptr,
                               NA, NB, E, COUT, TRAIN=train, IS_F64=f64, BP=128, BC=BC)
         # 3. main gradient pass
-        npp2 = _npp(max(NA, NB), CONFIG["b2_programs"])
+        G = CONFIG["b2_nodes"]
+        npp2 = _npp(max(NA, NB), CONFIG["b2_programs"], G)
         PA2, PB2 = -(-NA // npp2), -(-NB // npp2)
         NW = CMID * CIN + CMID + COUT * (CIN + CMID) + COUT
         part2 = torch.empty((PA2 + PB2, NW), dtype=acc, device=dev)
@@ -323,7 +334,7 @@ class _WeaveFn(torch.autograd.Function):
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, UA, UB, HA, ARGA, HB, ARGB,
             dgA, dgB, stat, coef, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, dxa, dxb, dua, dub,
             dfoa, dfob, part2, w1, w2, b2, E, NA, NB, PA2, npp2, CE, CO, CIN, CMID, COUT,
-            OFF_E, OFF_O, MODE=mode, IS_F64=f64, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
+            OFF_E, OFF_O, MODE=mode, IS_F64=f64, G=G, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
             num_warps=CONFIG["b2_warps"])
         # 4. weight gradients
         gw = torch.empty((NW,), dtype=dt, device=dev)
