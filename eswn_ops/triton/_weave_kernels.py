@@ -489,8 +489,8 @@ def _seg_b1_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
                  stat_p, bnw_p, bnb_p, pw_p, ND_p, part_p, w2_p, b2_p,
                  NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
                  HAS_PERM: tl.constexpr, MODE: tl.constexpr, IS_F64: tl.constexpr,
-                 G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
-                 BC: tl.constexpr):
+                 G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr,
+                 BM: tl.constexpr, BC: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
     ke, kem, ko, kom, cmv, cmm, cc, ccm = _channels(CE, CO, CMID, COUT, BE, BO, BM, BC)
@@ -548,8 +548,8 @@ def seg_b1_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, 
                   dga_p, dgb_p, stat_p, bnwa_p, bnba_p, bnwb_p, bnbb_p, pw_p, NDA_p, NDB_p,
                   part_p, w2_p, b2_p, E, NA, NB, PA, NPP, CE, CO, CIN, CMID, COUT,
                   OFF_E, OFF_O, MODE: tl.constexpr, IS_F64: tl.constexpr,
-                  G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
-                  BC: tl.constexpr):
+                  G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr,
+                  BM: tl.constexpr, BC: tl.constexpr):
     pid = tl.program_id(0)
     if pid < PA:
         _seg_b1_body(pid, pid, NA, E, x1a_p, dst_p, ptr_a, ptr_a, FA_p,
@@ -631,8 +631,8 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
                  dg_p, stat_p, coef_p, bnw_p, bnb_p, pw_p, ND_p, dx_p, du_p, dfo_p, part_p,
                  w1_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
                  HAS_PERM: tl.constexpr, MODE: tl.constexpr, IS_F64: tl.constexpr,
-                 G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr,
-                 BC: tl.constexpr):
+                 G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr,
+                 BM: tl.constexpr, BC: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
     ke, kem, ko, kom, cmv, cmm, cc, ccm = _channels(CE, CO, CMID, COUT, BE, BO, BM, BC)
