@@ -35,3 +35,18 @@ def test_tune_fused_settings_are_valid_configs():
                     assert set(cfg) == set(weave.CONFIG)
     for keys in tune_fused.KERNELS.values():
         assert all(k in weave.CONFIG for k in keys)
+
+
+def test_fused_kernels_compile_for_sm90():
+    # The interpreter runs the kernels' Python, not the compiler: lower every fused-layer
+    # kernel (each launch mode, fp32 and fp64, 1 and 2 nodes per step) to a cubin for sm_90
+    # with Triton's CUDA backend, so that what only the compiler rejects fails CI here and
+    # not on the card.
+    import pytest
+
+    pytest.importorskip("triton.backends.nvidia.compiler")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    r = subprocess.run([sys.executable, os.path.join("scripts", "triton_compile_check.py")],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "kernels compiled for sm_90, 0 failures" in r.stdout

@@ -151,15 +151,12 @@ def seg_rows(perm_ptr, pos, end, E, HAS_PERM: tl.constexpr):
 
 
 @triton.jit
-def argmax_merge(v, valid, pos, best, bnan, bpos, AXIS: tl.constexpr):
-    """Merge a tile ``v`` (row axis AXIS; positions ``pos``, broadcastable to v; mask
-    ``valid``) into the running (best value, best-is-NaN, best position) of each channel, the
-    state having v's shape without AXIS: (BLOCK_R, BLOCK_C) tiles with AXIS = 0, or
-    (SEGS, BLOCK_R, BLOCK_C) tiles of several segments with AXIS = 1.
+def argmax_tile(v, valid, pos, AXIS: tl.constexpr):
+    """Winner of a tile ``v`` along AXIS (positions ``pos``, broadcastable to v; mask
+    ``valid``): (best key, is-NaN flag, position; position 2**63 - 1 where nothing is valid).
 
     Order rule: NaN > +inf > ... > -inf; ties (and NaN vs NaN) go to the smaller position,
-    i.e. the first in segment order. bpos < 0 means "nothing seen yet".
-    """
+    i.e. the first in segment order."""
     isn = (v != v) & valid
     key = tl.where(valid, tl.where(isn, float("inf"), v), float("-inf"))
     tnan = tl.max(isn.to(tl.int32), axis=AXIS)
@@ -169,9 +166,17 @@ def argmax_merge(v, valid, pos, best, bnan, bpos, AXIS: tl.constexpr):
     big = 0x7FFFFFFFFFFFFFFF
     pos2 = pos.to(tl.int64) + tl.zeros_like(v).to(tl.int64)
     tpos = tl.min(tl.where(hit, pos2, big), axis=AXIS)
-    found = tpos != big
-    take = found & ((bpos < 0) | ((tnan > 0) & (bnan == 0))
-                    | ((bnan == 0) & (tnan == 0) & (tbest > best)))
+    return tbest, tnan, tpos
+
+
+@triton.jit
+def argmax_take(tbest, tnan, tpos, best, bnan, bpos, sel):
+    """Merge a tile's winner (argmax_tile) into the running (best value, best-is-NaN, best
+    position) where ``sel`` (broadcastable); the tile, coming later in segment order, wins
+    only when strictly greater (or the first NaN). bpos < 0 means "nothing seen yet"."""
+    found = tpos != 0x7FFFFFFFFFFFFFFF
+    take = sel & found & ((bpos < 0) | ((tnan > 0) & (bnan == 0))
+                          | ((bnan == 0) & (tnan == 0) & (tbest > best)))
     best = tl.where(take, tbest, best)
     bnan = tl.where(take, tnan, bnan)
     bpos = tl.where(take, tpos, bpos)

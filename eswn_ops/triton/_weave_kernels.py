@@ -27,7 +27,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-from eswn_ops.triton._utils import argmax_merge, seg_bounds, seg_rows
+from eswn_ops.triton._utils import argmax_take, argmax_tile, seg_bounds, seg_rows
 
 
 @triton.jit
@@ -91,14 +91,23 @@ def _group_rows(perm_p, start, end, t, E, HAS_PERM: tl.constexpr, G: tl.constexp
 
 @triton.jit
 def _rows_of(t, G: tl.constexpr, BR: tl.constexpr, BV: tl.constexpr):
-    """(G, BV) per-node values repeated for each of the node's BR rows: (G * BR, BV)."""
-    return tl.reshape(tl.broadcast_to(t[:, None, :], (G, BR, BV)), (G * BR, BV))
+    """(G, BV) per-node values repeated for each of the node's BR rows: (G * BR, BV); for
+    G = 1 the (1, BV) row itself, which broadcasts (no BR-row copy held in registers)."""
+    if G == 1:
+        r = t
+    else:
+        r = tl.reshape(tl.broadcast_to(t[:, None, :], (G, BR, BV)), (G * BR, BV))
+    return r
 
 
 @triton.jit
 def _per_node(t, G: tl.constexpr, BR: tl.constexpr, BV: tl.constexpr):
     """Sum of a (G * BR, BV) tile over each node's rows: (G, BV)."""
-    return tl.sum(tl.reshape(t, (G, BR, BV)), axis=1)
+    if G == 1:
+        r = tl.sum(t, axis=0)[None, :]
+    else:
+        r = tl.sum(tl.reshape(t, (G, BR, BV)), axis=1)
+    return r
 
 
 # Per-node matvecs in registers: (G, C, C) products, fewer registers than a tl.dot over the
@@ -287,6 +296,7 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
     cnt = tl.zeros([BC], ACC)
     mean = tl.zeros([BC], ACC)
     m2 = tl.zeros([BC], ACC)
+    gr = tl.arange(0, G * BR) // BR                               # node of each tile row
     for i in range(0, NPP, G):
         nd, valid, start, end = _group_range(pl, i, NPP, S, ptr_p, E, G)
         steps = tl.max(end - start, axis=0)
@@ -304,11 +314,16 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
         bpos = tl.full([G, BM], -1, tl.int64)
         for t in range(0, steps, BR):
             pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
+            pos = tl.reshape(pos2, (G * BR,))
             y = _edge_proj(x1_p, x2_p, oth_p, P1_p, row, pm, ke, kem, ko, kom, cmv, cmm, CE,
                            CO, CMID, w1eT, w1oT, c1r, IS_F64, MODE, ACC)
-            best, bnan, bpos = argmax_merge(tl.reshape(y, (G, BR, BM)),
-                                            pm2[:, :, None] & cmm[None, None, :],
-                                            pos2[:, :, None], best, bnan, bpos, 1)
+            # per node g, the tile's rows of g against row g of the (G, BM) state: G masked
+            # reductions of the 2D tile (a (G, BR, BM) reshape of it costs ~30 registers)
+            ym = pm[:, None] & cmm[None, :]
+            for g in tl.static_range(G):
+                tb, tn, tp = argmax_tile(y, ym & (gr == g)[:, None], pos[:, None], 0)
+                best, bnan, bpos = argmax_take(tb[None, :], tn[None, :], tp[None, :], best,
+                                               bnan, bpos, (tl.arange(0, G) == g)[:, None])
         has = bpos >= 0
         h = tl.where(has, tl.where(bnan > 0, float("nan"), best), 0.0)
         om = valid[:, None] & cmm[None, :]
