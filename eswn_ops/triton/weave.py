@@ -51,8 +51,8 @@ MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE = 0, 1, 2
 # Targets for the number of programs per stream (each program owns NPP consecutive nodes).
 # b2 has the largest per-program partial (the weight gradients), so it uses fewer programs.
 # *_warps: warps per program of each kernel, whose tiles are only BR x 16 to 32 wide. Each
-# program walks its nodes one after another, so a kernel is bound by the latency of that walk
-# times the nodes per resident program, and the registers per program (ptxas, sm_90:
+# program walks its nodes one step after another (G nodes a step, *_nodes below), so a kernel
+# is bound by the latency of a step times the steps per resident program, and the registers per program (ptxas, sm_90:
 # benchmarks/NOTES.md) decide how many programs an SM holds; benchmarks/tune_fused.py sweeps
 # every key. ESWN_FUSED_CONFIG (a JSON object, or the path of a file holding one) overrides
 # keys at import, e.g. the best configuration that tune_fused.py wrote.
