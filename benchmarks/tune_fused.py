@@ -5,9 +5,9 @@ on the ESWN training step and pick each kernel's best setting. GPU only.
 
 Each setting (warps per program, programs per stream, nodes per step of the segment kernels,
 rows per tile) is applied to every kernel at once, one training step runs under the profiler,
-and each kernel's GPU time is recorded. The kernels run one after another on one stream and do not share a setting except
-block_r, so each kernel's warps, programs and nodes per step are chosen on its own time;
-block_r on the sum.
+and each kernel's GPU time is recorded. The kernels run one after another on one stream and
+do not share a setting except block_r, so each kernel's warps, programs and nodes per step
+are chosen on its own time; block_r on the sum.
 The chosen configuration is then timed on the whole step against the shipped one, and written
 to DIR/fused_best.json (the ESWN_FUSED_CONFIG format) beside DIR/tune_fused.json (every row).
 """

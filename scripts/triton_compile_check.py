@@ -42,15 +42,10 @@ KERNELS = {"node_fwd_kernel": (0, 1), "seg_fwd_kernel": (0, 1, 2), "bn_stats_ker
            "bn_apply_kernel": None, "seg_b1_kernel": (0, 1, 2), "bn_bwd_kernel": None,
            "seg_b2_kernel": (0, 1, 2), "sum_rows_kernel": None, "fin_node_kernel": (0, 1),
            "fin_transpose_kernel": None}
-NODES_KEY = {"seg_fwd_kernel": "fwd_nodes", "seg_b1_kernel": "b1_nodes",
-             "seg_b2_kernel": "b2_nodes"}
+SEGMENT_KERNELS = {"seg_fwd_kernel", "seg_b1_kernel", "seg_b2_kernel"}  # take G
 WARPS_KEY = {"seg_fwd_kernel": "fwd_warps", "seg_b1_kernel": "b1_warps",
              "seg_b2_kernel": "b2_warps", "node_fwd_kernel": "node_warps",
              "fin_node_kernel": "node_warps"}
-
-
-def is_pointer(name: str) -> bool:
-    return name.endswith("_p") or name.endswith("_ptr") or name in INT64_PTRS
 
 
 def signature(fn, constexprs: dict, f64: bool) -> dict:
@@ -62,7 +57,7 @@ def signature(fn, constexprs: dict, f64: bool) -> dict:
             sig[name] = "*i64"
         elif name in INT32_PTRS:
             sig[name] = "*i32"
-        elif is_pointer(name):
+        elif name.endswith("_p") or name.endswith("_ptr"):
             sig[name] = "*fp64" if f64 else "*fp32"
         else:
             sig[name] = "i32"
@@ -107,9 +102,12 @@ def main(argv=None) -> int:
     for name, modes in KERNELS.items():
         fn = getattr(K, name)
         for mode, f64 in itertools.product(modes or (None,), (False, True)):
-            nodes = args.nodes if name in NODES_KEY and not f64 else args.nodes[:1]
-            if name not in NODES_KEY:
+            if name not in SEGMENT_KERNELS:
                 nodes = [1]
+            elif f64:
+                nodes = args.nodes[:1]
+            else:
+                nodes = args.nodes
             for g in nodes:
                 const = constexprs(fn, mode, f64, g, args.block_r)
                 warps = weave.CONFIG.get(WARPS_KEY.get(name, ""), 4)

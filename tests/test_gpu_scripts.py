@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -42,8 +44,6 @@ def test_fused_kernels_compile_for_sm90():
     # kernel (each launch mode, fp32 and fp64, 1 and 2 nodes per step) to a cubin for sm_90
     # with Triton's CUDA backend, so that what only the compiler rejects fails CI here and
     # not on the card.
-    import pytest
-
     pytest.importorskip("triton.backends.nvidia.compiler")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     r = subprocess.run([sys.executable, os.path.join("scripts", "triton_compile_check.py")],

@@ -68,10 +68,7 @@ def _group_range(pl, i, NPP, S, ptr_p, E, G: tl.constexpr):
     node = pl * NPP + i + tl.arange(0, G)
     valid = node < S
     nd = tl.minimum(node, S - 1).to(tl.int64)
-    start = tl.load(ptr_p + nd).to(tl.int64)
-    end = tl.load(ptr_p + nd + 1).to(tl.int64)
-    start = tl.minimum(tl.maximum(start, 0), E)
-    end = tl.minimum(tl.maximum(end, start), E)
+    start, end = seg_bounds(ptr_p, nd, E)
     end = tl.where(valid, end, start)
     return nd, valid, start, end
 
@@ -79,14 +76,12 @@ def _group_range(pl, i, NPP, S, ptr_p, E, G: tl.constexpr):
 @triton.jit
 def _group_rows(perm_p, start, end, t, E, HAS_PERM: tl.constexpr, G: tl.constexpr,
                 BR: tl.constexpr):
-    """Positions start[g] + t + r (r < BR) of the group's segments: (pos, pm) as (G, BR)
-    tiles, and the rows and mask flattened to (G * BR,) in node order (rows outside [0, E)
-    masked, as seg_rows)."""
-    pos2 = start[:, None] + t + tl.arange(0, BR)[None, :]
-    pos = tl.reshape(pos2, (G * BR,))
+    """Positions start[g] + t + r (r < BR) of the group's segments, their rows and mask, each
+    (G * BR,) in node order (rows outside [0, E) masked, as seg_rows)."""
+    pos = tl.reshape(start[:, None] + t + tl.arange(0, BR)[None, :], (G * BR,))
     end_r = tl.reshape(tl.broadcast_to(end[:, None], (G, BR)), (G * BR,))
     row, pm = seg_rows(perm_p, pos, end_r, E, HAS_PERM)
-    return pos2, tl.reshape(pm, (G, BR)), row, pm
+    return pos, row, pm
 
 
 @triton.jit
@@ -313,8 +308,7 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
         bnan = tl.zeros([G, BM], tl.int32)
         bpos = tl.full([G, BM], -1, tl.int64)
         for t in range(0, steps, BR):
-            pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
-            pos = tl.reshape(pos2, (G * BR,))
+            pos, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
             y = _edge_proj(x1_p, x2_p, oth_p, P1_p, row, pm, ke, kem, ko, kom, cmv, cmm, CE,
                            CO, CMID, w1eT, w1oT, c1r, IS_F64, MODE, ACC)
             # per node g, the tile's rows of g against row g of the (G, BM) state: G masked
@@ -333,7 +327,7 @@ def _seg_fwd_body(pl, prow, S, E, x1_p, x2_p, oth_p, ptr_p, perm_p, F_own_p, P1_
         hqr = _rows_of(_matvec(w2h, h) + c2, G, BR, BC)
         # pass 2 (rows cache-hot): v = W2 [z, h] + b2, BN partial statistics
         for t in range(0, steps, BR):
-            pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
+            pos, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
             v = _edge_proj(x1_p, x2_p, oth_p, P2_p, row, pm, ke, kem, ko, kom, cc, ccm, CE,
                            CO, COUT, w2eT, w2oT, hqr, IS_F64, MODE, ACC)
             vm = pm[:, None] & ccm[None, :]
@@ -537,7 +531,7 @@ def _seg_b1_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
         sd = tl.zeros([G, BC], ACC)
         sv = tl.zeros([G, BC], ACC)
         for t in range(0, steps, BR):
-            pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
+            pos, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
             x, u, vm, vh, o, dg, do = _bn_prelu_back(x1_p, oth_p, F_oth_p, dg_p, row, pm, ke,
                                                      kem, ko, kom, cc, ccm, CE, CO, COUT,
                                                      w2eT, w2oT, hqr, mu, inv, bw, bb, a,
@@ -712,8 +706,7 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
         apr = _rows_of(ap, G, BR, BM)
         dhr = _rows_of(dh, G, BR, BM)
         for t in range(0, steps, BR):
-            pos2, pm2, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
-            pos = tl.reshape(pos2, (G * BR,))
+            pos, row, pm = _group_rows(perm_p, start, end, t, E, HAS_PERM, G, BR)
             x, u, vm, vh, o, dg, do = _bn_prelu_back(x1_p, oth_p, F_oth_p, dg_p, row, pm, ke,
                                                      kem, ko, kom, cc, ccm, CE, CO, COUT,
                                                      w2eT, w2oT, hqr, mu, inv, bw, bb, a,

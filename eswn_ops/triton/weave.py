@@ -52,10 +52,11 @@ MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE = 0, 1, 2
 # b2 has the largest per-program partial (the weight gradients), so it uses fewer programs.
 # *_warps: warps per program of each kernel, whose tiles are only BR x 16 to 32 wide. Each
 # program walks its nodes one step after another (G nodes a step, *_nodes below), so a kernel
-# is bound by the latency of a step times the steps per resident program, and the registers per program (ptxas, sm_90:
-# benchmarks/NOTES.md) decide how many programs an SM holds; benchmarks/tune_fused.py sweeps
-# every key. ESWN_FUSED_CONFIG (a JSON object, or the path of a file holding one) overrides
-# keys at import, e.g. the best configuration that tune_fused.py wrote.
+# is bound by the latency of a step times the steps per resident program, and the registers
+# per program (ptxas, sm_90: benchmarks/NOTES.md) decide how many programs an SM holds;
+# benchmarks/tune_fused.py sweeps every key. ESWN_FUSED_CONFIG (a JSON object, or the path of
+# a file holding one) overrides keys at import, e.g. the best configuration that tune_fused.py
+# wrote.
 # *_nodes: nodes per step of a segment kernel (G in _weave_kernels), each step loading the
 # next BR rows of G segments as one tile so that G node walks are in flight per program.
 CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 512,
