@@ -30,6 +30,7 @@ import triton  # noqa: E402
 from triton.backends.compiler import GPUTarget  # noqa: E402
 from triton.compiler import ASTSource  # noqa: E402
 
+from benchmarks.tune_fused import KERNELS as TUNED  # noqa: E402
 from eswn_ops.triton import _weave_kernels as K  # noqa: E402
 from eswn_ops.triton import weave  # noqa: E402
 
@@ -42,10 +43,10 @@ KERNELS = {"node_fwd_kernel": (0, 1), "seg_fwd_kernel": (0, 1, 2), "bn_stats_ker
            "bn_apply_kernel": None, "seg_b1_kernel": (0, 1, 2), "bn_bwd_kernel": None,
            "seg_b2_kernel": (0, 1, 2), "sum_rows_kernel": None, "fin_node_kernel": (0, 1),
            "fin_transpose_kernel": None}
-SEGMENT_KERNELS = {"seg_fwd_kernel", "seg_b1_kernel", "seg_b2_kernel"}  # take G
-WARPS_KEY = {"seg_fwd_kernel": "fwd_warps", "seg_b1_kernel": "b1_warps",
-             "seg_b2_kernel": "b2_warps", "node_fwd_kernel": "node_warps",
-             "fin_node_kernel": "node_warps"}
+# each tuned kernel's CONFIG keys (warps first, then programs and nodes per step) come from the
+# sweep's own table, so that a kernel given a setting there is compiled at it here
+WARPS_KEY = {name: keys[0] for name, keys in TUNED.items()}
+SEGMENT_KERNELS = {name for name, keys in TUNED.items() if any(k.endswith("_nodes") for k in keys)}
 
 
 def signature(fn, constexprs: dict, f64: bool) -> dict:
