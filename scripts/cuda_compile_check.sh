@@ -1,16 +1,28 @@
 #!/usr/bin/env bash
 # Compile and link the CUDA kernels on a machine without a GPU, against a CUDA build of torch,
 # then load the library and check that every op has a CUDA kernel registered. Used by CI.
-#   ESWN_CUDA_VENV   venv holding a CUDA torch (default .venv-cuda, created if missing)
+#   ESWN_CUDA_VENV   venv holding a CUDA torch (default: /opt/venv-cuda when it holds one, as on
+#                    the dev machine, else .venv-cuda, created if missing: ~7 GB)
 #   ESWN_CUDA_TORCH  the torch to install there (default torch==2.14.1, a CUDA 13.0 build)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-VENV=${ESWN_CUDA_VENV:-.venv-cuda}
-if [ ! -x "$VENV/bin/python" ]; then python3 -m venv "$VENV"; fi
-if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(0 if torch.version.cuda else 1)" 2>/dev/null; then
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check "${ESWN_CUDA_TORCH:-torch==2.14.1}" numpy ninja "setuptools>=64" wheel
+has_cuda_torch() {
+  "$1/bin/python" -c "import torch, sys; sys.exit(0 if torch.version.cuda else 1)" 2>/dev/null
+}
+VENV=${ESWN_CUDA_VENV:-}
+if [ -z "$VENV" ]; then
+  if [ -x /opt/venv-cuda/bin/python ] && has_cuda_torch /opt/venv-cuda; then VENV=/opt/venv-cuda
+  else VENV=.venv-cuda; fi
 fi
-"$VENV/bin/python" -m pip install -q --disable-pip-version-check ninja "setuptools>=64" wheel
+if [ ! -x "$VENV/bin/python" ]; then python3 -m venv "$VENV"; fi
+if ! has_cuda_torch "$VENV"; then
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check \
+    "${ESWN_CUDA_TORCH:-torch==2.14.1}" numpy ninja "setuptools>=64" wheel
+fi
+# only when missing: the venv may be shared (ESWN_CUDA_VENV), and a reinstall needs the network
+if ! "$VENV/bin/python" -c "import ninja, setuptools, wheel" 2>/dev/null; then
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check ninja "setuptools>=64" wheel
+fi
 # nvcc on PATH may be a wrapper script: find the toolkit root from the real binary it runs.
 NVCC=$(command -v nvcc)
 REAL=$(grep -o '/[^ ]*/bin/nvcc' "$NVCC" 2>/dev/null | head -1 || true)
@@ -22,6 +34,7 @@ export CPATH=${NVINC}${CPATH:+:$CPATH}
 export PATH="$CUDA_HOME/bin:$PATH" FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 export MAX_JOBS=${MAX_JOBS:-2}
 OUTDIR=$(mktemp -d)
+trap 'rm -rf "$OUTDIR"' EXIT  # build objects are ~90 MB; CI runs this on every push
 echo "CUDA_HOME=$CUDA_HOME CPATH=$CPATH"
 "$VENV/bin/python" setup.py -q build_ext --build-temp "$OUTDIR/tmp" --build-lib "$OUTDIR/lib"
 SO=$(ls "$OUTDIR"/lib/eswn_ops/_C*.so)

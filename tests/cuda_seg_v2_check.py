@@ -95,9 +95,9 @@ def child(env_extra, mode, path):
     subprocess.run([sys.executable, "-c", CHILD, path, mode], env=env, check=True)
 
 
-def main():
+def run_all(d):
+    """Compare (and on a GPU time) the variants, children writing into folder d; failures."""
     import torch
-    d = tempfile.mkdtemp()
     runs = {"v1": {"ESWN_SEG_VARIANT": "v1"}, "v2": {"ESWN_SEG_VARIANT": "v2"},
             "v2_T64": {"ESWN_SEG_VARIANT": "v2", "ESWN_SEG_V2_ROWS_PER_WARP": "64"},
             "v2_T8192": {"ESWN_SEG_VARIANT": "v2", "ESWN_SEG_V2_ROWS_PER_WARP": "8192"}}
@@ -115,20 +115,28 @@ def main():
                                    t1.view(torch.int32) if t1.dtype == torch.float32 else t1):
                     print(f"FAIL {key}: v2 depends on T ({name})"); bad += 1
         if key.startswith(("max/", "linear/")):
-            ok = torch.equal(a[1], b[1]) and torch.equal(a[0].view(torch.int32), b[0].view(torch.int32))
+            ok = (torch.equal(a[1], b[1])
+                  and torch.equal(a[0].view(torch.int32), b[0].view(torch.int32)))
         else:
             ok = torch.allclose(a[0], b[0], rtol=1e-5, atol=1e-6, equal_nan=True)
         if not ok:
             print(f"FAIL {key}: v2 != v1"); bad += 1
     print(f"{len(out['v1'])} cases compared, {bad} failures")
     if os.environ.get("ESWN_SEG_V2_CHECK_SMALL") == "1":  # CPU: nothing to time
-        sys.exit(1 if bad else 0)
+        return bad
     for k in ("v1", "v2"):
         p = os.path.join(d, k + ".json")
         child(runs[k], "time", p)
         out[k + "_t"] = json.load(open(p))
     for op in out["v1_t"]:
         print(f"{op:26s} v1 {out['v1_t'][op]:.4f} ms   v2 {out['v2_t'][op]:.4f} ms")
+    return bad
+
+
+def main():
+    # the children's outputs are ~100 MB each: a folder that outlives the run fills the disk
+    with tempfile.TemporaryDirectory() as d:
+        bad = run_all(d)
     sys.exit(1 if bad else 0)
 
 
