@@ -5,16 +5,20 @@
 The Triton interpreter (CPU tests, TRITON_INTERPRET=1) runs the kernels' Python, not the
 compiler, so an error that only the compiler sees (a tl.dot or tl.reshape shape it rejects,
 a layout it cannot convert, an unsupported op) would surface only on the card. This script
-lowers every kernel of eswn_ops/triton/_weave_kernels.py, in each mode it is launched in,
-through Triton's CUDA backend down to a cubin (Triton's own ptxas) for a GPUTarget of compute
-capability 9.0, at the shipped launch settings and at the given nodes per step. --regs also
+runs eswn_ops/triton/weave.py's layer (forward and backward; modes first / mean / transpose;
+fp32 and fp64; training, and inference forward) on small CPU tensors with every kernel of
+_weave_kernels.py replaced by a recorder, so that what it compiles is each launch as weave.py
+makes it: the same constexprs, argument types and num_warps, at the shipped settings with the
+given nodes per step (every CONFIG *_nodes key) and BR, at the channel widths of the training
+step (split 16, 16 channels). Each distinct launch is lowered through Triton's CUDA backend
+down to a cubin (Triton's own ptxas) for a GPUTarget of compute capability 9.0. --regs also
 prints ptxas's register and spill counts per kernel (the figures in benchmarks/NOTES.md).
 Exit status 1 when any kernel fails to compile. Needs TRITON_INTERPRET unset.
 """
 from __future__ import annotations
 
 import argparse
-import itertools
+import contextlib
 import os
 import re
 import subprocess
@@ -26,52 +30,143 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 if os.environ.get("TRITON_INTERPRET", "0") == "1":
     sys.exit("triton_compile_check: unset TRITON_INTERPRET (the interpreter compiles nothing)")
 
+import torch  # noqa: E402
 import triton  # noqa: E402
 from triton.backends.compiler import GPUTarget  # noqa: E402
 from triton.compiler import ASTSource  # noqa: E402
 
-from benchmarks.tune_fused import KERNELS as TUNED  # noqa: E402
+from eswn_ops.edge_set import EdgeSet  # noqa: E402
+from eswn_ops.nn.eswn import WeaveLayer  # noqa: E402
 from eswn_ops.triton import _weave_kernels as K  # noqa: E402
 from eswn_ops.triton import weave  # noqa: E402
 
 TARGET = GPUTarget("cuda", 90, 32)
-# pointer arguments that are not of the layer's float dtype (weave.py's launches)
-INT64_PTRS = {"dst_p", "src_p", "ptr_a", "ptr_b", "perm_b", "nbta_p", "nbtb_p"}
-INT32_PTRS = {"ARGA_p", "ARGB_p"}
-# kernel -> the modes it is launched in (MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE), None: no MODE
-KERNELS = {"node_fwd_kernel": (0, 1), "seg_fwd_kernel": (0, 1, 2), "bn_stats_kernel": None,
-           "bn_apply_kernel": None, "seg_b1_kernel": (0, 1, 2), "bn_bwd_kernel": None,
-           "seg_b2_kernel": (0, 1, 2), "sum_rows_kernel": None, "fin_node_kernel": (0, 1),
-           "fin_transpose_kernel": None}
-# each tuned kernel's CONFIG keys (warps first, then programs and nodes per step) come from the
-# sweep's own table, so that a kernel given a setting there is compiled at it here
-WARPS_KEY = {name: keys[0] for name, keys in TUNED.items()}
-SEGMENT_KERNELS = {name for name, keys in TUNED.items() if any(k.endswith("_nodes") for k in keys)}
+LAUNCH_OPTIONS = ("num_warps", "num_stages", "num_ctas")
+PTR_TYPES = {torch.float32: "*fp32", torch.float64: "*fp64", torch.int64: "*i64",
+             torch.int32: "*i32"}
+# the training step's widths (benchmarks/train_step.py): split D = 16, C = 16 channels
+D, C = 16, 16
 
 
-def signature(fn, constexprs: dict, f64: bool) -> dict:
-    sig = {}
-    for name in fn.arg_names:
-        if name in constexprs:
-            sig[name] = "constexpr"
-        elif name in INT64_PTRS:
-            sig[name] = "*i64"
-        elif name in INT32_PTRS:
-            sig[name] = "*i32"
-        elif name.endswith("_p") or name.endswith("_ptr"):
-            sig[name] = "*fp64" if f64 else "*fp32"
+class Launch:
+    """One launch as weave.py made it: the kernel, its Triton signature, constexprs, options."""
+
+    def __init__(self, fn, args, kwargs, phase):
+        self.fn, self.phase = fn, phase
+        self.options = {k: kwargs.pop(k) for k in LAUNCH_OPTIONS if k in kwargs}
+        values = dict(zip(fn.arg_names, args), **kwargs)
+        self.constexprs, self.signature = {}, {}
+        for p in fn.params:
+            v = values[p.name] if p.name in values or not p.has_default else p.default
+            if p.is_constexpr:
+                self.constexprs[p.name] = v
+                self.signature[p.name] = "constexpr"
+            elif isinstance(v, torch.Tensor):
+                self.signature[p.name] = PTR_TYPES[v.dtype]
+            elif isinstance(v, bool):
+                self.signature[p.name] = "i1"
+            elif isinstance(v, int):
+                self.signature[p.name] = "i32" if -2 ** 31 <= v < 2 ** 31 else "i64"
+            elif isinstance(v, float):
+                self.signature[p.name] = "fp32"
+            else:
+                raise TypeError(f"{fn.__name__}: argument {p.name} of type {type(v).__name__}")
+
+    def key(self):
+        return (self.fn.__name__, tuple(self.signature.items()),
+                tuple(self.constexprs.items()), tuple(self.options.items()))
+
+    def describe(self):
+        c = self.constexprs
+        f64 = "fp64" if "*fp64" in self.signature.values() else "fp32"
+        return (f"{self.fn.__name__} mode={c.get('MODE')} {f64} G={c.get('G', 1)} "
+                f"BR={c.get('BR', '-')} warps={self.options.get('num_warps', 4)} {self.phase}")
+
+
+def launchable() -> dict:
+    """The kernels of _weave_kernels that weave.py launches: by that file's convention the
+    JIT functions named *_kernel (the others are helpers inlined into them)."""
+    return {n: f for n, f in vars(K).items()
+            if isinstance(f, triton.runtime.JITFunction) and n.endswith("_kernel")}
+
+
+@contextlib.contextmanager
+def recording(launches: list, phase: list):
+    """Every kernel of _weave_kernels replaced by a recorder of its launches; the layer made
+    to take the fused path on CPU tensors (whose launches then run nothing)."""
+    kernels = launchable()
+
+    class Recorder:
+        def __init__(self, fn):
+            self.fn = fn
+
+        def __getitem__(self, grid):
+            def launch(*args, **kwargs):
+                launches.append(Launch(self.fn, args, kwargs, phase[0]))
+            return launch
+
+    def no_fallback(*a, **k):
+        raise AssertionError("weave_layer fell back to the unfused composition")
+
+    saved = (weave.supported, weave._fallback)
+    weave.supported = lambda *a, **k: True
+    weave._fallback = no_fallback
+    for n, f in kernels.items():
+        setattr(K, n, Recorder(f))
+    try:
+        yield
+    finally:
+        for n, f in kernels.items():
+            setattr(K, n, f)
+        weave.supported, weave._fallback = saved
+
+
+def record_layers(dtype, phase: list, launches: list):
+    """Run the fused layer in each mode, training (forward + backward) then inference."""
+    n = 48  # 48 A- and 48 B-nodes, 4 edges per node (the values are never read)
+    src = torch.arange(n).repeat_interleave(4)
+    dst = (src + torch.tensor([0, 5, 17, 30]).repeat(n)) % n
+    ptr = torch.tensor([0, n])
+    es = EdgeSet.from_coo(src, dst, ptr, ptr)
+    idx = (es.src, es.dst, es.row_ptr, es.col_ptr, es.col_perm)
+    E = es.num_edges
+    for first, cross in ((True, "mean"), (False, "mean"), (False, "transpose")):
+        layer = WeaveLayer(2 * D + 1 if first else 2 * C, C, C).to(dtype)
+        if first:
+            state = [torch.randn(n, D, dtype=dtype), torch.randn(n, D, dtype=dtype),
+                     torch.rand(E, dtype=dtype)]
         else:
-            sig[name] = "i32"
-    return sig
+            state = [torch.randn(E, C, dtype=dtype) for _ in range(2)]
+        for train in (True, False):
+            phase[0] = "train" if train else "eval"
+            layer.train(train)
+            st = [t.clone().requires_grad_(train) for t in state]
+            with torch.set_grad_enabled(train):
+                gA, gB = weave.weave_layer(st, idx, layer.tensors(), layer.bn_a, layer.bn_b,
+                                           first, cross)
+                if train:
+                    torch.autograd.grad(gA.sum() + gB.sum(), st + list(layer.parameters()))
 
 
-def constexprs(fn, mode, f64: bool, nodes: int, block_r: int) -> dict:
-    """The constexpr arguments as weave.py passes them for C = 16 channels (blocks of 16)."""
-    vals = dict(MODE=mode, STATS=True, TRAIN=True, UPDATE=True, MOMN_A=False, MOMN_B=False,
-                IS_F64=f64, G=nodes, BR=block_r, BE=16, BO=16, BM=16, BC=16, BP=128,
-                BLOCK_E=64, BLOCK=1024, BLOCK_P=64, BLOCK_N=64, eps_a=1e-5, eps_b=1e-5,
-                mom_a=0.1, mom_b=0.1)
-    return {p.name: vals[p.name] for p in fn.params if p.is_constexpr}
+def collect(nodes: list, block_r: int) -> list:
+    """The distinct launches at each nodes-per-step setting (fp64 at the first only)."""
+    launches, phase, seen, out = [], ["train"], set(), []
+    saved = dict(weave.CONFIG)
+    try:
+        with recording(launches, phase):
+            for i, g in enumerate(nodes):
+                weave.CONFIG.update({k: g for k in weave.CONFIG if k.endswith("_nodes")},
+                                    block_r=block_r)
+                for dtype in (torch.float32, torch.float64)[:2 if i == 0 else 1]:
+                    record_layers(dtype, phase, launches)
+    finally:
+        weave.CONFIG.clear()
+        weave.CONFIG.update(saved)
+    for launch in launches:
+        if launch.key() not in seen:
+            seen.add(launch.key())
+            out.append(launch)
+    return out
 
 
 def ptxas_counts(ptx: str):
@@ -98,37 +193,30 @@ def main(argv=None) -> int:
     ap.add_argument("--block-r", type=int, default=weave.CONFIG["block_r"])
     ap.add_argument("--regs", action="store_true", help="print ptxas registers / spills")
     args = ap.parse_args(argv)
-    failures = 0
+    launches = collect(args.nodes, args.block_r)
+    missing = sorted(set(launchable()) - {launch.fn.__name__ for launch in launches})
+    if missing:  # a kernel that no launch reaches is not checked: say so and fail
+        print(f"FAIL kernels never launched by weave.py: {missing}", flush=True)
+    failures = len(missing)
     done = 0
-    for name, modes in KERNELS.items():
-        fn = getattr(K, name)
-        for mode, f64 in itertools.product(modes or (None,), (False, True)):
-            if name not in SEGMENT_KERNELS:
-                nodes = [1]
-            elif f64:
-                nodes = args.nodes[:1]
-            else:
-                nodes = args.nodes
-            for g in nodes:
-                const = constexprs(fn, mode, f64, g, args.block_r)
-                warps = weave.CONFIG.get(WARPS_KEY.get(name, ""), 4)
-                what = (f"{name} mode={mode} {'fp64' if f64 else 'fp32'} G={g} "
-                        f"BR={args.block_r} warps={warps}")
-                try:
-                    src = ASTSource(fn=fn, signature=signature(fn, const, f64), constexprs=const)
-                    k = triton.compile(src, target=TARGET, options=dict(num_warps=warps))
-                    if not k.asm.get("cubin"):
-                        raise RuntimeError("no cubin")
-                except Exception as exc:  # report every failing kernel, then fail
-                    failures += 1
-                    print(f"FAIL {what}: {type(exc).__name__}: {str(exc)[:600]}", flush=True)
-                    continue
-                done += 1
-                extra = ""
-                if args.regs:
-                    regs, spill = ptxas_counts(k.asm["ptx"])
-                    extra = f": {regs} registers, {spill} B spills"
-                print(f"ok   {what}{extra}", flush=True)
+    for launch in launches:
+        what = launch.describe()
+        try:
+            src = ASTSource(fn=launch.fn, signature=launch.signature,
+                            constexprs=launch.constexprs)
+            k = triton.compile(src, target=TARGET, options=launch.options)
+            if not k.asm.get("cubin"):
+                raise RuntimeError("no cubin")
+        except Exception as exc:  # report every failing kernel, then fail
+            failures += 1
+            print(f"FAIL {what}: {type(exc).__name__}: {str(exc)[:600]}", flush=True)
+            continue
+        done += 1
+        extra = ""
+        if args.regs:
+            regs, spill = ptxas_counts(k.asm["ptx"])
+            extra = f": {regs} registers, {spill} B spills"
+        print(f"ok   {what}{extra}", flush=True)
     print(f"{done} kernels compiled for sm_90, {failures} failures")
     return 1 if failures else 0
 

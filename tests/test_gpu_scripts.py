@@ -41,9 +41,9 @@ def test_tune_fused_settings_are_valid_configs():
 
 def test_fused_kernels_compile_for_sm90():
     # The interpreter runs the kernels' Python, not the compiler: lower every fused-layer
-    # kernel (each launch mode, fp32 and fp64, 1 and 2 nodes per step) to a cubin for sm_90
-    # with Triton's CUDA backend, so that what only the compiler rejects fails CI here and
-    # not on the card.
+    # launch as weave.py makes it (each mode, fp32 and fp64, training and inference, 1 and 2
+    # nodes per step) to a cubin for sm_90 with Triton's CUDA backend, so that what only the
+    # compiler rejects fails CI here and not on the card.
     pytest.importorskip("triton.backends.nvidia.compiler")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     r = subprocess.run([sys.executable, os.path.join("scripts", "triton_compile_check.py")],
