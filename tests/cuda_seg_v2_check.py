@@ -96,7 +96,8 @@ def child(env_extra, mode, path):
 
 
 def run_all(d):
-    """Compare (and on a GPU time) the variants, children writing into folder d; failures."""
+    """Compare (on a GPU also time) the variants, the children writing into folder d.
+    Returns the number of failures."""
     import torch
     runs = {"v1": {"ESWN_SEG_VARIANT": "v1"}, "v2": {"ESWN_SEG_VARIANT": "v2"},
             "v2_T64": {"ESWN_SEG_VARIANT": "v2", "ESWN_SEG_V2_ROWS_PER_WARP": "64"},
