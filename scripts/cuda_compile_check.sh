@@ -11,7 +11,7 @@ has_cuda_torch() {
 }
 VENV=${ESWN_CUDA_VENV:-}
 if [ -z "$VENV" ]; then
-  if [ -x /opt/venv-cuda/bin/python ] && has_cuda_torch /opt/venv-cuda; then VENV=/opt/venv-cuda
+  if has_cuda_torch /opt/venv-cuda; then VENV=/opt/venv-cuda
   else VENV=.venv-cuda; fi
 fi
 if [ ! -x "$VENV/bin/python" ]; then python3 -m venv "$VENV"; fi
