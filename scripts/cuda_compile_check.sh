@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Compile and link the CUDA kernels on a machine without a GPU, against a CUDA build of torch,
 # then load the library and check that every op has a CUDA kernel registered. Used by CI.
-#   ESWN_CUDA_VENV   venv holding a CUDA torch (default: /opt/venv-cuda when it holds one, as on
-#                    the dev machine, else .venv-cuda, created if missing: ~7 GB)
+#   ESWN_CUDA_VENV   venv holding a CUDA torch (default: /opt/venv-cuda when it holds one,
+#                    else .venv-cuda, created if missing: ~7 GB)
 #   ESWN_CUDA_TORCH  the torch to install there (default torch==2.14.1, a CUDA 13.0 build)
 set -euo pipefail
 cd "$(dirname "$0")/.."
