@@ -26,6 +26,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks._timing import cuda_time, meta  # noqa: E402
 from benchmarks.train_step import clustered_features  # noqa: E402
+from eswn_ops.edge_set import pad_to_flat  # noqa: E402
 from eswn_ops.nn import ESWN  # noqa: E402
 from eswn_ops.triton import weave  # noqa: E402
 
@@ -78,8 +79,9 @@ def main(argv=None):
     fa, fb, r = clustered_features(8, 1024, 64, 16, 32)
     fa, fb = fa.to(dev).requires_grad_(True), fb.to(dev).requires_grad_(True)
     model = ESWN(64, split=16, layers=10, channels=16, radius=r).to(dev).train()
-    edges = model(fa, fb).edges
-    es_state = model.select_edges(fa, fb, edges.ptr_a, edges.ptr_b)
+    # select_edges takes the flat (N, C) features with their offsets, as forward passes them
+    (fa_flat, ptr_a), (fb_flat, ptr_b) = pad_to_flat(fa), pad_to_flat(fb)
+    es_state = model.select_edges(fa_flat, fb_flat, ptr_a, ptr_b)
 
     def layers_only():  # the weaving + output layers on a fixed edge set (no selection)
         es, dist, fa_pt, fb_pt = es_state

@@ -158,13 +158,13 @@ def test_static_inputs_layout():
         st.load((fa, fb, torch.zeros(E + 21)), (torch.zeros(E + 21, dtype=torch.long),) * 5)
 
 
-def _assert_same(ref, got, exact):
+def _assert_same(ref, got, exact, tol=1e-5):
     for i, (a, b) in enumerate(zip(ref, got)):
         assert b is not None, f"item {i} missing"
         if exact:
             assert torch.equal(a, b), f"item {i} differs: {(a - b).abs().max()}"
         else:
-            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=lambda m: f"{i}: {m}")
+            torch.testing.assert_close(b, a, rtol=tol, atol=tol, msg=lambda m: f"{i}: {m}")
 
 
 @pytest.mark.parametrize("dev", PAD_DEVICES)
@@ -294,8 +294,8 @@ def _snapshot(model, out, xa, xb):
             + [b.clone() for b in model.buffers()])
 
 
-def _close(ref, got, backend):
-    _assert_same(ref, got, exact=backend == "emulated")
+def _close(ref, got, backend, tol=1e-5):
+    _assert_same(ref, got, exact=backend == "emulated", tol=tol)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -321,7 +321,11 @@ def test_graphed_training_steps_match_eager(backend, monkeypatch):
             opt.step()
             if step != 1:  # step 3 accumulates onto step 2's gradients
                 opt.zero_grad(set_to_none=True)
-        _close(snaps[0], snaps[1], backend)
+        # On the card the graphed model runs on the padded bucket: cuBLAS and the fused
+        # kernels see other shapes and sum in another order, and each SGD step carries those
+        # fp32 roundings into the next step's weights (H100, 2026-12-21: one of 480 feature
+        # gradients off by 1.8e-5 relative after three steps), so 1e-4 there.
+        _close(snaps[0], snaps[1], backend, tol=1e-4 if backend == "cuda" else 1e-5)
     st = graphed.graph_cache.stats
     assert st.get("captures") == 2 and st.get("replays") == 3, st
     assert graphed.graph_cache.num_sets == 2

@@ -117,8 +117,11 @@ def test_linear_segment_max_matches_reference(device, backend, dtype):
 
 def _edge_sets_agree(got, want, xa, xb, r):
     """Same edges, except those whose distance is within 1e-5 * max(1, r) of r."""
+    # compared on the CPU: callers pass a result of any backend and a reference computed
+    # on the same (possibly CUDA) inputs
     gs, gd, gdist = (t.cpu() for t in got)
-    ws, wd, wdist = want
+    ws, wd, wdist = (t.cpu() for t in want)
+    xa, xb = xa.cpu(), xb.cpu()
     nb = max(xb.shape[0], 1)
     gk, wk = set((gs * nb + gd).tolist()), set((ws * nb + wd).tolist())
     for k in gk ^ wk:

@@ -16,6 +16,7 @@ the registered op, whose behaviour is unchanged.
 from __future__ import annotations
 
 import functools
+import inspect
 from typing import Callable
 
 import torch
@@ -61,11 +62,27 @@ _PLAIN = (torch.Tensor, nn.Parameter)  # subclasses (DTensor, ...) keep the op's
 
 
 def eager_function(op, setup_context: Callable, backward: Callable):
-    """A torch.autograd.Function running ``op.body`` with the op's autograd formula."""
+    """A torch.autograd.Function running ``op.body`` with the op's autograd formula.
+
+    The Function is the classic kind (``forward(ctx, *args)`` calling the op's
+    ``setup_context`` itself) rather than one with a separate ``setup_context``: for the
+    latter, ``Function.apply`` binds the arguments through ``inspect.signature`` on every call,
+    which measured 59% of ``apply``'s host time (cProfile, segment_max with the launch
+    stubbed, CPU, 2026-12-21). The op's defaults are filled in here once instead.
+    """
+    params = list(inspect.signature(op.body).parameters.values())
+    defaults = tuple(p.default for p in params)
+    body = op.body
+
+    def forward(ctx, *args):
+        if len(args) < len(params):
+            args = args + defaults[len(args):]
+        out = body(*args)
+        setup_context(ctx, args, out)
+        return out
+
     return type(
-        f"_Eager{op.body.__name__}",
+        f"_Eager{body.__name__}",
         (torch.autograd.Function,),
-        {"forward": staticmethod(op.body),
-         "setup_context": staticmethod(setup_context),
-         "backward": staticmethod(backward)},
+        {"forward": staticmethod(forward), "backward": staticmethod(backward)},
     )
