@@ -40,10 +40,11 @@ run_selfchecks() {
   [ $rc -eq 0 ] || status=1
   # the kernel variants kept for comparison ("environment;arguments"): the radius v1 kernels,
   # the v2 screen with no bitmask (recompute path) and with a 4 KiB mask (rows split at the
-  # budget), the segment ops v2 at the automatic and at the smallest and a large warp share
+  # budget), the segment ops v1 and v2 for every op (the default picks one per op), v2 at the
+  # automatic and at the smallest and a large warp share
   local variants=("ESWN_RADIUS_VARIANT=old;-k radius" "ESWN_RADIUS_MASK_BYTES=0;-k radius"
                   "ESWN_RADIUS_MASK_BYTES=4096;-k radius")
-  $HAS_SEG_V2 && variants+=("ESWN_SEG_VARIANT=v2;-k segment"
+  $HAS_SEG_V2 && variants+=("ESWN_SEG_VARIANT=v1;-k segment" "ESWN_SEG_VARIANT=v2;-k segment"
                             "ESWN_SEG_VARIANT=v2 ESWN_SEG_V2_ROWS_PER_WARP=64;-k segment"
                             "ESWN_SEG_VARIANT=v2 ESWN_SEG_V2_ROWS_PER_WARP=8192;-k segment")
   for v in "${variants[@]}"; do
@@ -146,10 +147,12 @@ if has bench || has tune; then wait_bg "$quality_pid" quality; quality_pid=; fi
 if has bench; then
   say "bench: ops"
   timeout 240 python benchmarks/ops_gpu.py --out "$J" 2>&1 | grep -v '^{' | tee -a "$LOG"
-  if $HAS_SEG_V2; then
-    say "bench: ops, segment kernels v2 (ESWN_SEG_VARIANT=v2)"
-    mkdir -p "$J/seg_v2"
-    ESWN_SEG_VARIANT=v2 timeout 240 python benchmarks/ops_gpu.py --out "$J/seg_v2" 2>&1 | grep -v '^{' | tee -a "$LOG"
+  if $HAS_SEG_V2; then  # each variant for every op: the figures behind the per-op default
+    for v in v1 v2; do
+      say "bench: ops, segment kernels $v (ESWN_SEG_VARIANT=$v)"
+      mkdir -p "$J/seg_$v"
+      ESWN_SEG_VARIANT=$v timeout 240 python benchmarks/ops_gpu.py --out "$J/seg_$v" 2>&1 | grep -v '^{' | tee -a "$LOG"
+    done
   fi
   say "bench: training step"
   timeout 300 python benchmarks/train_step.py --profile --out "$J" 2>&1 | grep -v "^{" | tee -a "$LOG"

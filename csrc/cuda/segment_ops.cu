@@ -2,14 +2,19 @@
 // (+backward), segment_mean_gather, segment_softmax(+backward). Kernels live in the per-op
 // headers; this file holds the host wrappers and the registration. No host synchronisation.
 //
-// Forward variants of segment_max, linear_segment_max and segment_softmax: the environment variable
-// ESWN_SEG_VARIANT (read once, at the first call) selects "v1" (default: the kernels of
-// segment_max.cuh / linear_segment_max.cuh / segment_softmax.cuh) or "v2" (segment_v2.cuh, launched
-// from segment_v2.cu, its own translation unit so that the two compile in parallel; unmeasured on a
-// GPU; it covers float32 / float64 and moderate channel counts and falls back to v1 elsewhere, see
-// segment_v2.cuh). Any other value raises a ValueError at every call of these ops. Backward kernels
-// and segment_mean_gather have one variant. For tests, ESWN_SEG_V2_ROWS_PER_WARP sets the positions
-// per warp of v2 (its results do not depend on it).
+// Forward variants of segment_max, linear_segment_max and segment_softmax: v1 (the kernels of
+// segment_max.cuh / linear_segment_max.cuh / segment_softmax.cuh) and v2 (segment_v2.cuh, launched
+// from segment_v2.cu, its own translation unit so that the two compile in parallel; float32 /
+// float64 and moderate channel counts, v1 elsewhere, see segment_v2.cuh). The environment variable
+// ESWN_SEG_VARIANT (read once, at the first call) is "auto" (the default), "v1" or "v2"; any other
+// value raises a ValueError at every call of these ops. "auto" takes per op the variant that was
+// faster on the H100 (2026-12-21, benchmarks/RESULTS.md; both variants bit-identical there):
+// linear_segment_max v2 (1.5x at E = 262,144 and 5x at 4,194,304, C = 16), segment_max v2 on
+// src-grouped segments (1.0x / 1.2x) and on perm-grouped ones from 2^24 elements on (v1 was 1.4x
+// faster at 262,144 x 16, v2 1.26x faster at 4,194,304 x 16; the switch point between them is
+// interpolated, not measured), segment_softmax v1 (1.1x-1.7x faster at both sizes). Backward
+// kernels and segment_mean_gather have one variant. For tests, ESWN_SEG_V2_ROWS_PER_WARP sets the
+// positions per warp of v2 (its results do not depend on it).
 #include <torch/library.h>
 
 #include <algorithm>
@@ -64,19 +69,28 @@ SegInputs prepare_segments(const at::Tensor& x, const at::Tensor& ptr,
 }
 
 // ------------------------------------------------------------------ variant selection (v1 / v2)
-enum class SegVariant { kV1, kV2 };
+enum class SegVariant { kAuto, kV1, kV2 };
 
 SegVariant seg_variant() {
   static const std::string raw = [] {
     const char* e = std::getenv("ESWN_SEG_VARIANT");
     return std::string(e != nullptr ? e : "");
   }();
-  if (raw.empty() || raw == "v1") return SegVariant::kV1;
+  if (raw.empty() || raw == "auto") return SegVariant::kAuto;
+  if (raw == "v1") return SegVariant::kV1;
   if (raw == "v2") return SegVariant::kV2;
-  TORCH_CHECK_VALUE(false, "ESWN_SEG_VARIANT must be \"v1\" (the default) or \"v2\", got \"", raw,
-                    "\"");
+  TORCH_CHECK_VALUE(false, "ESWN_SEG_VARIANT must be \"auto\" (the default), \"v1\" or ",
+                    "\"v2\", got \"", raw, "\"");
   return SegVariant::kV1;
 }
+
+// Whether an op runs v2: forced by ESWN_SEG_VARIANT, else the measured choice ("auto" above).
+bool use_v2(bool auto_choice) {
+  const SegVariant v = seg_variant();
+  return v == SegVariant::kV2 || (v == SegVariant::kAuto && auto_choice);
+}
+
+constexpr int64_t kV2PermMinElements = int64_t{1} << 24;  // segment_max (perm): v2 from here on
 
 // v2_dtype, v2_rows_ok, linear_v2_ok and the v2 launchers: segment_v2_launch.h
 
@@ -91,7 +105,7 @@ std::tuple<at::Tensor, at::Tensor> segment_max_cuda(const at::Tensor& x_in,
   if (in.S == 0 || in.C == 0) return {out, arg};
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const unsigned grid = grid_for(in.S, kSegWarpsPerBlock);
-  const bool want_v2 = seg_variant() == SegVariant::kV2;
+  const bool want_v2 = use_v2(!in.has_perm || in.E * in.C >= kV2PermMinElements);
   ESWN_DISPATCH_FEATURES(in.x.scalar_type(), "segment_max_cuda", [&] {
     dispatch_ptr_perm(in.ptr, in.perm_p(), [&](auto ptag, auto qtag) {
       using ptr_t = decltype(ptag);
@@ -182,7 +196,7 @@ std::tuple<at::Tensor, at::Tensor> linear_segment_max_cuda(
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const int64_t CmidP = ceil_div(Cmid, kLinCh) * kLinCh;
   const size_t optin = at::cuda::getCurrentDeviceProperties()->sharedMemPerBlockOptin;
-  const bool want_v2 = seg_variant() == SegVariant::kV2;
+  const bool want_v2 = use_v2(true);
   ESWN_DISPATCH_FEATURES(in.x.scalar_type(), "linear_segment_max_cuda", [&] {
     using acc = acc_t<scalar_t>;
     int64_t wpb = 8;
@@ -327,7 +341,7 @@ at::Tensor segment_softmax_cuda(const at::Tensor& x_in, const at::Tensor& ptr_in
   auto out = at::empty_like(in.x);
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const unsigned grid = grid_for(in.S, kSegWarpsPerBlock);
-  const bool want_v2 = seg_variant() == SegVariant::kV2;
+  const bool want_v2 = use_v2(false);
   ESWN_DISPATCH_FEATURES(in.x.scalar_type(), "segment_softmax_cuda", [&] {
     dispatch_ptr_perm(in.ptr, in.perm_p(), [&](auto ptag, auto qtag) {
       using ptr_t = decltype(ptag);

@@ -59,9 +59,13 @@ MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE = 0, 1, 2
 # wrote.
 # *_nodes: nodes per step of a segment kernel (G in _weave_kernels), each step loading the
 # next BR rows of G segments as one tile so that G node walks are in flight per program.
-CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 512,
-          "node_programs": 4096, "block_r": 16, "fwd_warps": 4, "b1_warps": 4,
-          "b2_warps": 4, "node_warps": 4, "fwd_nodes": 1, "b1_nodes": 1, "b2_nodes": 1}
+# The values are tune_fused.py's choice on the training step of benchmarks/train_step.py
+# (H200, 2026-12-21, commit 3ac03cd; benchmarks/RESULTS.md): one warp per program, 4 nodes a
+# step in fwd / b1 and 2 in b2, which took the five kernels' GPU time per step from 9.41 ms
+# (the earlier 4 warps, 1 node a step, b2 over 512 programs) to 5.54 ms.
+CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 2048,
+          "node_programs": 4096, "block_r": 16, "fwd_warps": 1, "b1_warps": 1,
+          "b2_warps": 1, "node_warps": 1, "fwd_nodes": 4, "b1_nodes": 4, "b2_nodes": 2}
 
 
 def config_from_json(text: str) -> dict:
