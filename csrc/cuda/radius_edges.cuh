@@ -82,7 +82,8 @@
 //   (2 D floats read) per band pair.
 //
 // Performance prediction, H100 SXM, B = 8, N = M = 4096, D = 240, 1,048,548 edges
-// (UNMEASURED; v1 measured 4.96 ms, cdist + threshold + nonzero 2.97 ms):
+// (made before the first GPU run; v1 measured 4.96 ms, cdist + threshold + nonzero 2.97 ms; v2
+// measured on the H100, 2026-12-21: 1.45 ms, 2.04x, against the 0.5-0.7 ms predicted here):
 //   - screen: 64.4 GFLOP once (v1: twice). Per SM and 32-wide chunk, 2 blocks move 128 KB
 //     through ldmatrix + 64 KB of cp.async stores = 1536 cycles at 128 B/clk, against 1024
 //     mma.m16n8k8 (~4-6 cycles each per sub-partition on the legacy mma path): shared-memory

@@ -52,8 +52,10 @@
 //    2 <= C and C * sizeof <= 128 bytes; linear_segment_max with Cin, Cmid <= 32 (float32) or
 //    <= 16 (float64). float16 / bfloat16, wider rows and C = 1 use v1.
 //
-// PERFORMANCE PREDICTION (UNMEASURED; H100 SXM, E = 4,194,304, C = 16, fp32, 32 rows per
-// segment, S = 131,072; %copy as in benchmarks/RESULTS.md):
+// PERFORMANCE PREDICTION (made before the first GPU run; H100 SXM, E = 4,194,304, C = 16, fp32,
+// 32 rows per segment, S = 131,072; %copy as in benchmarks/RESULTS.md). Measured on the H100,
+// 2026-12-21 (src / perm where both ran): segment_max 0.146 / 0.220 ms, linear_segment_max src
+// 0.240 ms, segment_softmax 0.345 / 0.545 ms (v1 faster for softmax: see segment_ops.cu):
 //    segment_max src           ~0.13-0.15 ms (65-75%)   v1 0.183 ms
 //    segment_max perm          ~0.17-0.21 ms (52-64%)   v1 0.268 ms
 //    linear_segment_max src    ~0.15-0.19 ms (52-65%)   v1 1.22 ms

@@ -131,7 +131,8 @@ most of it the autograd engine delivering 90 parameter gradients, which eager mo
 well. Add on the GPU host ~10 launches (8 input copies, 2 output clones) and one graph launch
 per direction.
 
-Prediction (UNMEASURED; from benchmarks/RESULTS.md and NOTES.md, H100, the size above):
+Prediction (made before any GPU run; from benchmarks/RESULTS.md and NOTES.md, H100, the size above;
+the measured figures follow it):
 the step is 23.8 ms with 11.8 ms of GPU time. With the stack replayed from graphs its host
 cost drops from ~7 ms (10 layers x ~0.7 ms) to ~1 ms, and the GPU no longer waits on
 launches inside the stack; the rest of the step (edge selection with its host sync, output
@@ -142,6 +143,10 @@ than now and ~4.2x faster than the torch composition (52.6 ms). The 8x target (6
 needs the segment kernels' GPU time cut (NOTES.md: seg_fwd + b1 + b2 = 0.84 ms per layer
 against a ~0.03 ms floor each; the predicted retune to ~6 ms of GPU time would give ~7 ms per
 step with graphs).
+
+Measured (H100, 2026-12-21, commit d3c5f33, benchmarks/train_step.py): 14.63 ms per step,
+3.41x the torch composition (49.94 ms), 62.8 MiB peak (0.03 of the composition's); 11.9 ms of
+it GPU time, 8.9 ms of that in the fused segment kernels at the launch configuration of then.
 """
 from __future__ import annotations
 

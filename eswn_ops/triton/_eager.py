@@ -5,7 +5,9 @@ kernels; that registration is also what ``torch.ops.eswn_ops.triton_*`` calls go
 eager mode, and its dispatch chain costs more host time than the kernel launch itself. Measured
 on the H100 (2026-12-14, segment_max at E = 262,144, benchmarks/tune_triton_ops.py): 74.8 us
 per ``torch.ops`` call against 20.9 us for the raw Triton launch, which put every Triton op at
-2.3-3x the compiled CUDA op at that size while the GPU work is ~10 us.
+2.3-3x the compiled CUDA op at that size while the GPU work is ~10 us. On 2026-12-21 the
+public Triton call measured 103.0 us on the H100 before ``eager_function`` built a classic
+Function (below) and 63.4 us after it, on the H200 (compiled 31.5 us, raw launch 21.6 us).
 
 So in plain eager mode the public Triton functions call the op's Python body directly, with
 its autograd formula (the same ``setup_context`` / ``backward`` pair registered on the op) in

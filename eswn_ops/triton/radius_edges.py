@@ -82,7 +82,8 @@ Exactness: an element that is not near has |e| > margin >= |e - (d2e - r2)|, so 
   and emulate TF32 truncation (CONFIG["emulate_tf32"]) to check the margin.
 
 Performance prediction, H100 SXM, B = 8, N = M = 4096, D = 240, fp32, ~32 neighbours
-  (UNMEASURED; this is what the GPU run must check):
+  (made before the first GPU run; measured on the H100, 2026-12-21: 2.70 ms, 1.10x
+  cdist + threshold + nonzero at 2.97 ms, against the 0.5-0.8 ms predicted here):
   * count pass: 2 * 8 * 4096^2 * 240 = 64.4 GFLOP. TF32 dense peak ~495 TFLOP/s, but with
     fp32 operands a 128 x 128 tile brings 32 FLOP per byte read from L2, so at ~5.5-7 TB/s
     of L2 bandwidth the pass is L2-bound at ~180-220 TFLOP/s; a short K (7.5 K steps per
