@@ -9,7 +9,9 @@
 // ESWN_SEG_VARIANT (read once, at the first call) is "auto" (the default), "v1" or "v2"; any other
 // value raises a ValueError at every call of these ops. "auto" takes per op the variant that was
 // faster on the H100 (2026-12-21, benchmarks/RESULTS.md; both variants bit-identical there):
-// linear_segment_max v2 (1.5x at E = 262,144 and 5x at 4,194,304, C = 16), segment_max v2 on
+// linear_segment_max v2 (1.5x at E = 262,144 and 5x at 4,194,304, C = 16, src-grouped; the
+// perm-grouped case was not timed on v2: v1 is 1.2-1.4x slower there than on src-grouped rows,
+// and v2's gather cost at 262,144 in segment_max, +0.014 ms, leaves it ahead), segment_max v2 on
 // src-grouped segments (1.0x / 1.2x) and on perm-grouped ones from 2^24 elements on (v1 was 1.4x
 // faster at 262,144 x 16, v2 1.26x faster at 4,194,304 x 16; the switch point between them is
 // interpolated, not measured), segment_softmax v1 (1.1x-1.7x faster at both sizes). Backward
