@@ -1,4 +1,5 @@
-"""Timing helpers shared by the GPU benchmarks: CUDA-event medians and the copy ceiling."""
+"""Timing helpers shared by the GPU benchmarks: CUDA-event medians, the copy ceiling, peak
+memory, per-kernel GPU time, and the run's metadata."""
 from __future__ import annotations
 
 import os
@@ -44,6 +45,30 @@ def peak_extra(fn):
     out = fn()
     torch.cuda.synchronize()
     return out, torch.cuda.max_memory_allocated() - base
+
+
+def kernel_times(fn, runs=3):
+    """{kernel name: GPU microseconds per call of fn} from torch.profiler over ``runs`` calls
+    (after one warm-up call), and the wall milliseconds per call measured around them. A
+    kernel-sum well below the wall time means host work or a host sync between kernels."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        t0 = time.perf_counter()
+        for _ in range(runs):
+            fn()
+        torch.cuda.synchronize()
+        wall_ms = (time.perf_counter() - t0) / runs * 1e3
+    out = {}
+    for ev in prof.key_averages():  # kernels (and memcpy / memset) carry the device time
+        t = getattr(ev, "self_device_time_total", None)
+        if t is None:
+            t = getattr(ev, "self_cuda_time_total", 0.0)
+        if t > 0:
+            out[ev.key] = float(t) / runs
+    return out, wall_ms
 
 
 def meta():

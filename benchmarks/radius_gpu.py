@@ -1,7 +1,11 @@
 """radius_edges on the GPU against torch.cdist + threshold + nonzero: time and peak memory.
 
 Default size (issue 4): B = 8, N = M = 4096, D = 240, r chosen for ~32 neighbours per A-node.
-    python benchmarks/radius_gpu.py [--out DIR]
+    python benchmarks/radius_gpu.py [--profile] [--out DIR]
+
+--profile adds each variant's GPU time per kernel (torch.profiler) beside its wall time, to
+the table and the JSON: where the time of radius_edges goes (screen, row counts, scan, the one
+host sync, fill).
 """
 from __future__ import annotations
 
@@ -16,13 +20,18 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
-from benchmarks._timing import cuda_time, meta, peak_extra  # noqa: E402
+from benchmarks._timing import cuda_time, kernel_times, meta, peak_extra  # noqa: E402
 
 
 def cdist_threshold(xa, xb, B, N, M, r):
     d = torch.cdist(xa.view(B, N, -1), xb.view(B, M, -1))
     b, n, m = (d <= r).nonzero(as_tuple=True)
     return b * N + n, b * M + m, d[b, n, m]
+
+
+def _with_backend(be, fn):
+    with eswn_ops.backend(be):
+        return fn()
 
 
 def main(argv=None):
@@ -32,6 +41,7 @@ def main(argv=None):
     p.add_argument("--dim", type=int, default=240)
     p.add_argument("--k", type=int, default=32, help="target neighbours per A-node")
     p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
+    p.add_argument("--profile", action="store_true", help="GPU time per kernel of each variant")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
     args = p.parse_args(argv)
     dev = torch.device("cuda")
@@ -54,6 +64,7 @@ def main(argv=None):
     ms = cuda_time(lambda: cdist_threshold(xa, xb, B, N, N, r), warmup=2, repeats=10)
     rows.append(dict(variant="cdist+threshold+nonzero", ms=ms, peak_bytes=ref_peak,
                      edges=ref[0].numel(), out_bytes=out_bytes))
+    fns = {rows[0]["variant"]: lambda: cdist_threshold(xa, xb, B, N, N, r)}
     for be in args.backends:
         if not ((be == "compiled" and eswn_ops.compiled_has_cuda()) or
                 (be == "triton" and eswn_ops.triton_available())):
@@ -67,6 +78,8 @@ def main(argv=None):
                          edges=got[0].numel(), out_bytes=sum(t.numel() * t.element_size()
                                                              for t in got),
                          same_count_as_cdist=same))
+        fns[rows[-1]["variant"]] = (lambda be=be: _with_backend(
+            be, lambda: eswn_ops.radius_edges(xa, xb, pa, pa, r)))
         print(json.dumps(rows[-1]), flush=True)
     m = meta()
     print(f"\nradius_edges B={B} N=M={N} D={D} r={r:.4f} ({m['card']}, torch {m['torch']}, "
@@ -80,6 +93,18 @@ def main(argv=None):
         print(f"{r_['variant']:<26} {r_['edges']:>9} {r_['ms']:>9.2f} "
               f"{r_['peak_bytes'] / 2**20:>10.1f} {r_['peak_over_output']:>9.2f} "
               f"{r_['speedup_vs_cdist']:>7.2f}x")
+    if args.profile:  # after the table: a profiler failure must not cost the timings above
+        for r_ in rows:
+            try:
+                kt, wall = kernel_times(fns[r_["variant"]])
+            except Exception as exc:  # pragma: no cover - profiler trouble on the card
+                print(f"\n--- {r_['variant']}: profile failed: {type(exc).__name__}: {exc}")
+                continue
+            r_["kernel_us"], r_["profiled_wall_ms"] = kt, wall
+            print(f"\n--- {r_['variant']}: kernels {sum(kt.values()) / 1e3:.3f} ms of GPU time "
+                  f"in {wall:.3f} ms wall per call")
+            for name, us in sorted(kt.items(), key=lambda kv: -kv[1])[:10]:
+                print(f"  {us:>9.1f} us  {name[:90]}")
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "radius_gpu.json"), "w") as fh:
         json.dump(dict(meta=m, r=r, rows=rows), fh, indent=1)

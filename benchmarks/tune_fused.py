@@ -24,7 +24,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from benchmarks._timing import cuda_time, meta  # noqa: E402
+from benchmarks._timing import cuda_time, kernel_times, meta  # noqa: E402
 from benchmarks.train_step import clustered_features  # noqa: E402
 from eswn_ops.edge_set import pad_to_flat  # noqa: E402
 from eswn_ops.nn import ESWN  # noqa: E402
@@ -51,23 +51,22 @@ def setting(progs, warps, br, nodes=1):
     return cfg
 
 
-def kernel_times(step):
-    """GPU microseconds per kernel name over one call of step()."""
-    from torch.profiler import ProfilerActivity, profile
-
-    torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CUDA]) as prof:
-        step()
-        torch.cuda.synchronize()
+def fused_kernel_times(step):
+    """GPU microseconds per call of step() of each fused-layer kernel (KERNELS)."""
     out = defaultdict(float)
-    for ev in prof.key_averages():
-        t = getattr(ev, "device_time_total", None)
-        if t is None:
-            t = getattr(ev, "cuda_time_total", 0.0)
+    for key, us in kernel_times(step, runs=1)[0].items():
         for name in KERNELS:
-            if name in ev.key:
-                out[name] += float(t)
+            if name in key:
+                out[name] += us
     return dict(out)
+
+
+def fixed_edges(model, fa, fb):
+    """(EdgeSet, dist, fa_pt, fb_pt) of padded (B, N, C) features, as ``model.forward`` selects
+    them (select_edges takes the flat features with their offsets), for timing the layers on a
+    fixed edge set."""
+    (fa_flat, ptr_a), (fb_flat, ptr_b) = pad_to_flat(fa), pad_to_flat(fb)
+    return model.select_edges(fa_flat, fb_flat, ptr_a, ptr_b)
 
 
 def main(argv=None):
@@ -79,9 +78,7 @@ def main(argv=None):
     fa, fb, r = clustered_features(8, 1024, 64, 16, 32)
     fa, fb = fa.to(dev).requires_grad_(True), fb.to(dev).requires_grad_(True)
     model = ESWN(64, split=16, layers=10, channels=16, radius=r).to(dev).train()
-    # select_edges takes the flat (N, C) features with their offsets, as forward passes them
-    (fa_flat, ptr_a), (fb_flat, ptr_b) = pad_to_flat(fa), pad_to_flat(fb)
-    es_state = model.select_edges(fa_flat, fb_flat, ptr_a, ptr_b)
+    es_state = fixed_edges(model, fa, fb)
 
     def layers_only():  # the weaving + output layers on a fixed edge set (no selection)
         es, dist, fa_pt, fb_pt = es_state
@@ -110,7 +107,7 @@ def main(argv=None):
         try:
             layers_only()  # compile
             torch.cuda.synchronize()
-            kt = kernel_times(layers_only)
+            kt = fused_kernel_times(layers_only)
         except Exception as exc:  # a setting that does not compile or run (e.g. resources)
             print(f"programs={progs} warps={warps} block_r={br} nodes={nodes}: "
                   f"{type(exc).__name__}: {exc}"[:300])
@@ -149,7 +146,7 @@ def main(argv=None):
         weave.CONFIG.update(cfg)
         timed[label] = dict(layers_ms=cuda_time(layers_only, warmup=2, repeats=7),
                             step_ms=cuda_time(full, warmup=1, repeats=7),
-                            kernel_us=kernel_times(layers_only))
+                            kernel_us=fused_kernel_times(layers_only))
         print(f"{label}: {json.dumps(timed[label])}", flush=True)
     weave.CONFIG.clear()
     weave.CONFIG.update(base)

@@ -157,7 +157,7 @@ if has bench; then
   say "bench: training step"
   timeout 300 python benchmarks/train_step.py --profile --out "$J" 2>&1 | grep -v "^{" | tee -a "$LOG"
   say "bench: radius"
-  timeout 240 python benchmarks/radius_gpu.py --out "$J" 2>&1 | grep -v '^{' | tee -a "$LOG"
+  timeout 240 python benchmarks/radius_gpu.py --profile --out "$J" 2>&1 | grep -v '^{' | tee -a "$LOG"
   say "bench: radius, CUDA v1 kernels (ESWN_RADIUS_VARIANT=old)"
   mkdir -p "$J/radius_old"
   ESWN_RADIUS_VARIANT=old timeout 120 python benchmarks/radius_gpu.py --backends compiled \

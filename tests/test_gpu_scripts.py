@@ -39,6 +39,27 @@ def test_tune_fused_settings_are_valid_configs():
         assert all(k in weave.CONFIG for k in keys)
 
 
+def test_tune_fused_fixed_edges_on_cpu():
+    # the sweep times the layers on one edge set built from the benchmark's padded features
+    # (a 3-D input passed straight to select_edges crashed the first run on the card)
+    import torch
+
+    sys.path.insert(0, ROOT)
+    from benchmarks import tune_fused
+    from benchmarks.train_step import clustered_features
+    from eswn_ops.nn import ESWN
+
+    fa, fb, r = clustered_features(2, 64, 32, 8, 4)
+    model = ESWN(32, split=8, layers=2, channels=8, radius=r).train()
+    es, dist, fa_pt, fb_pt = tune_fused.fixed_edges(model, fa, fb)
+    want = model(fa, fb).edges
+    assert es.num_edges == want.num_edges > 0
+    assert torch.equal(es.src, want.src) and torch.equal(es.dst, want.dst)
+    assert dist.shape == (es.num_edges,) and fa_pt.shape[0] == fa.shape[0] * fa.shape[1]
+    s = model.score_edges(es, dist, fa_pt, fb_pt)
+    assert s.shape == (es.num_edges,) and torch.isfinite(s).all()
+
+
 def test_fused_kernels_compile_for_sm90():
     # The interpreter runs the kernels' Python, not the compiler: lower every fused-layer
     # launch as weave.py makes it (each mode, fp32 and fp64, training and inference, 1 and 2
