@@ -10,6 +10,7 @@ host sync, fill).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -27,11 +28,6 @@ def cdist_threshold(xa, xb, B, N, M, r):
     d = torch.cdist(xa.view(B, N, -1), xb.view(B, M, -1))
     b, n, m = (d <= r).nonzero(as_tuple=True)
     return b * N + n, b * M + m, d[b, n, m]
-
-
-def _with_backend(be, fn):
-    with eswn_ops.backend(be):
-        return fn()
 
 
 def main(argv=None):
@@ -58,28 +54,32 @@ def main(argv=None):
     r = float(d0.flatten().kthvalue(args.k * N).values)
     del d0
     pa = (torch.arange(B + 1) * N).to(dev)
+    def baseline():
+        return cdist_threshold(xa, xb, B, N, N, r)
+
+    def ours():  # on the backend of the enclosing eswn_ops.backend(...)
+        return eswn_ops.radius_edges(xa, xb, pa, pa, r)
+
     rows = []
-    ref, ref_peak = peak_extra(lambda: cdist_threshold(xa, xb, B, N, N, r))
+    ref, ref_peak = peak_extra(baseline)
     out_bytes = sum(t.numel() * t.element_size() for t in ref)
-    ms = cuda_time(lambda: cdist_threshold(xa, xb, B, N, N, r), warmup=2, repeats=10)
+    ms = cuda_time(baseline, warmup=2, repeats=10)
     rows.append(dict(variant="cdist+threshold+nonzero", ms=ms, peak_bytes=ref_peak,
                      edges=ref[0].numel(), out_bytes=out_bytes))
-    fns = {rows[0]["variant"]: lambda: cdist_threshold(xa, xb, B, N, N, r)}
+    runs = {rows[0]["variant"]: (None, baseline)}  # variant -> (backend, function), --profile
     for be in args.backends:
         if not ((be == "compiled" and eswn_ops.compiled_has_cuda()) or
                 (be == "triton" and eswn_ops.triton_available())):
             continue
         with eswn_ops.backend(be):
-            got, peak = peak_extra(lambda: eswn_ops.radius_edges(xa, xb, pa, pa, r))
-            ms = cuda_time(lambda: eswn_ops.radius_edges(xa, xb, pa, pa, r), warmup=2,
-                           repeats=10)
+            got, peak = peak_extra(ours)
+            ms = cuda_time(ours, warmup=2, repeats=10)
         same = got[0].numel() == ref[0].numel()
         rows.append(dict(variant=f"radius_edges[{be}]", ms=ms, peak_bytes=peak,
                          edges=got[0].numel(), out_bytes=sum(t.numel() * t.element_size()
                                                              for t in got),
                          same_count_as_cdist=same))
-        fns[rows[-1]["variant"]] = (lambda be=be: _with_backend(
-            be, lambda: eswn_ops.radius_edges(xa, xb, pa, pa, r)))
+        runs[rows[-1]["variant"]] = (be, ours)
         print(json.dumps(rows[-1]), flush=True)
     m = meta()
     print(f"\nradius_edges B={B} N=M={N} D={D} r={r:.4f} ({m['card']}, torch {m['torch']}, "
@@ -95,8 +95,10 @@ def main(argv=None):
               f"{r_['speedup_vs_cdist']:>7.2f}x")
     if args.profile:  # after the table: a profiler failure must not cost the timings above
         for r_ in rows:
+            be, fn = runs[r_["variant"]]
             try:
-                kt, wall = kernel_times(fns[r_["variant"]])
+                with eswn_ops.backend(be) if be else contextlib.nullcontext():
+                    kt, wall = kernel_times(fn)
             except Exception as exc:  # pragma: no cover - profiler trouble on the card
                 print(f"\n--- {r_['variant']}: profile failed: {type(exc).__name__}: {exc}")
                 continue

@@ -72,12 +72,11 @@ def eager_function(op, setup_context: Callable, backward: Callable):
     which measured 59% of ``apply``'s host time (cProfile, segment_max with the launch
     stubbed, CPU, 2026-12-21). The op's defaults are filled in here once instead.
     """
-    params = list(inspect.signature(op.body).parameters.values())
-    defaults = tuple(p.default for p in params)
     body = op.body
+    defaults = tuple(p.default for p in inspect.signature(body).parameters.values())
 
     def forward(ctx, *args):
-        if len(args) < len(params):
+        if len(args) < len(defaults):
             args = args + defaults[len(args):]
         out = body(*args)
         setup_context(ctx, args, out)
