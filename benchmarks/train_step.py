@@ -7,8 +7,10 @@ Default size (issue 4): B = 8, N = M = 1024, L = 10, 16 channels, 32 edges per A
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
+import shutil
 import sys
 
 import torch
@@ -37,12 +39,20 @@ def clustered_features(B, N, C, split, k, seed=0):
     return fa, fb, r
 
 
-def profile(model, step, label, fa, fb, rows=12):
+def profile(model, step, label, fa, fb, rows=12, out=None):
     from torch.profiler import ProfilerActivity, profile as prof
 
     with prof(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as p:
         step()
         torch.cuda.synchronize()
+    if out:  # the timeline (where the GPU waits on the host), gzipped chrome trace
+        os.makedirs(out, exist_ok=True)
+        slug = "".join(c if c.isalnum() else "_" for c in label).strip("_")
+        path = os.path.join(out, f"trace_{slug}.json")
+        p.export_chrome_trace(path)
+        with open(path, "rb") as src, gzip.open(path + ".gz", "wb") as dst:
+            shutil.copyfileobj(src, dst)
+        os.remove(path)
     print(f"\n--- profile: {label} (by GPU time)")
     ka = p.key_averages()
     print(ka.table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=60))
@@ -91,15 +101,30 @@ def main(argv=None):
         # the default backends (fused Triton layer + the per-op defaults), weaving layers
         # replayed from CUDA graphs (eswn_ops.nn.graphs)
         variants.append(("eswn[auto, cuda graphs]", "auto", dict(cuda_graphs=True)))
-    variants.append(("torch composition", "reference", dict(impl="torch",
-                                                            memory_efficient=False)))
+    torch_kw = dict(impl="torch", memory_efficient=False)
+    variants.append(("torch composition", "reference", torch_kw))
+    # The step of a training loop: the gradients are reset (optimizer.zero_grad(), whose
+    # default is set_to_none=True) before the backward, so autograd hands each parameter its
+    # new gradient instead of launching an add per parameter. The figures before 2026-12-22
+    # were taken with the gradients accumulating from step to step; the rows "grads
+    # accumulated" keep that definition for comparison (not profiled).
+    if eswn_ops.triton_available() and not args.no_graphs:
+        variants.append(("eswn[auto, cuda graphs], grads accumulated", "auto",
+                         dict(cuda_graphs=True, accumulate=True)))
+    variants.append(("torch composition, grads accumulated", "reference",
+                     dict(torch_kw, accumulate=True)))
     rows = []
     for name, be, kw in variants:
+        kw = dict(kw)
+        accumulate = kw.pop("accumulate", False)
         torch.manual_seed(0)
         model = ESWN(args.in_channels, split=16, layers=args.layers, channels=args.channels,
                      radius=r, **kw).to(dev).train()
 
         def step():
+            if not accumulate:
+                model.zero_grad(set_to_none=True)
+                fa.grad = fb.grad = None
             out = model(fa, fb)
             out.scores.square().mean().backward()
             return out.edges.num_edges
@@ -108,23 +133,28 @@ def main(argv=None):
             step()
             E, peak = peak_extra(step)
             ms = cuda_time(step, warmup=2, repeats=args.repeats)
-            if args.profile:
-                profile(model, step, name, fa, fb)
-        rows.append(dict(variant=name, E=E, ms=ms, peak_bytes=peak))
+            if args.profile and not accumulate:
+                # the timeline of the graphed step only (the others' traces are large)
+                profile(model, step, name, fa, fb,
+                        out=args.out if kw.get("cuda_graphs") else None)
+        rows.append(dict(variant=name, E=E, ms=ms, peak_bytes=peak, accumulate=accumulate))
         if kw.get("cuda_graphs"):  # captures / replays / eager fallbacks: did it replay?
             rows[-1]["graph_stats"] = dict(model.graph_cache.stats)
         print(json.dumps(rows[-1]), flush=True)
         del model
-    base = rows[-1]
+    base = {acc: next(r for r in rows if r["variant"].startswith("torch composition")
+                      and r["accumulate"] == acc) for acc in (False, True)}
     m = meta()
     print(f"\nESWN training step B={args.batch} N=M={args.n} L={args.layers} "
           f"C={args.channels} k={args.k} ({m['card']}, torch {m['torch']}, {m['date']}, "
           f"commit {m['commit']})")
-    print(f"{'variant':<22} {'E':>8} {'ms':>9} {'peak MiB':>10} {'speedup':>8} {'mem ratio':>9}")
+    print("(speedup and memory against the torch composition of the same gradient handling)")
+    print(f"{'variant':<43} {'E':>8} {'ms':>9} {'peak MiB':>10} {'speedup':>8} {'mem ratio':>9}")
     for r in rows:
-        r["speedup_vs_torch"] = base["ms"] / r["ms"]
-        r["mem_vs_torch"] = r["peak_bytes"] / base["peak_bytes"]
-        print(f"{r['variant']:<22} {r['E']:>8} {r['ms']:>9.2f} {r['peak_bytes'] / 2**20:>10.1f} "
+        b = base[r["accumulate"]]
+        r["speedup_vs_torch"] = b["ms"] / r["ms"]
+        r["mem_vs_torch"] = r["peak_bytes"] / b["peak_bytes"]
+        print(f"{r['variant']:<43} {r['E']:>8} {r['ms']:>9.2f} {r['peak_bytes'] / 2**20:>10.1f} "
               f"{r['speedup_vs_torch']:>7.2f}x {r['mem_vs_torch']:>9.3f}")
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "train_step.json"), "w") as fh:

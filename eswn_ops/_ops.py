@@ -8,6 +8,7 @@ own beyond reshaping, and torch.compile can trace them.
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Optional, Tuple
 
 import torch
@@ -71,8 +72,15 @@ def radius_edges(
         )
     V.same_device(xa, "xa", V.tensor(ptr_a, "ptr_a"), "ptr_a")
     V.same_device(xa, "xa", V.tensor(ptr_b, "ptr_b"), "ptr_b")
-    V.ptr(ptr_a, xa.shape[0], "ptr_a", "xa")
-    V.ptr(ptr_b, xb.shape[0], "ptr_b", "xb")
+    be = _lib.resolve("radius_edges", xa.device)
+    # The compiled op checks the offsets' values itself, on the host copy of ptr_a / ptr_b it
+    # needs anyway (csrc: check_offsets), and both compiled and Triton ops check finiteness in
+    # the one host read that sizes their output, raising ValueError naming xa / xb before
+    # anything is allocated. Checking here as well cost ~8 host syncs and five isfinite
+    # kernels (~0.12 ms of GPU time at B = 8, N = M = 4096, D = 240) per call on the GPU.
+    with V.trusted_indices() if be == "compiled" else contextlib.nullcontext():
+        V.ptr(ptr_a, xa.shape[0], "ptr_a", "xa")
+        V.ptr(ptr_b, xb.shape[0], "ptr_b", "xb")
     if ptr_a.numel() != ptr_b.numel():
         raise ValueError(
             f"ptr_a and ptr_b must describe the same number of pairs, got {ptr_a.numel() - 1} "
@@ -81,10 +89,9 @@ def radius_edges(
     r = V.radius(r)
     k = V.optional_count(max_neighbors, "max_neighbors")
     cap = V.optional_count(max_edges, "max_edges")
-    V.finite(xa, "xa")
-    V.finite(xb, "xb")
-    be = _lib.resolve("radius_edges", xa.device)
     if be == "reference":
+        V.finite(xa, "xa")
+        V.finite(xb, "xb")
         return reference.radius_edges(
             xa, xb, ptr_a, ptr_b, r, None if k < 0 else k, None if cap < 0 else cap
         )

@@ -5,8 +5,8 @@
 #   self-check; the fused-layer and Triton tests), the op self-check under compute-sanitizer
 #   memcheck, then the GPU benchmarks. Logs go to $OUT, benchmark JSON/PNG to $OUT/json,
 #   packed into $OUT/json.tgz at the end (the device tool returns at most 8 files).
-# Usage: bash scripts/gpu_suite.sh [build|test|memcheck|large|bench|tune|quality|all]...
-#   (default: all = every step but quality)
+# Usage: bash scripts/gpu_suite.sh [build|test|memcheck|large|bench|tune|quality|sweep|ncu|all]...
+#   (default: all = every step but quality, sweep and ncu)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-benchmarks/out/gpu}
@@ -16,7 +16,7 @@ J="$OUT/json"; mkdir -p "$J"   # benchmark JSON / PNG, packed into json.tgz at t
 export PYTHONUNBUFFERED=1 ESWN_OPS_QUIET=1
 export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 steps=("$@"); [ ${#steps[@]} -eq 0 ] && steps=(all)
-has() { for s in "${steps[@]}"; do { [ "$s" = "$1" ] || { [ "$s" = all ] && [ "$1" != quality ]; }; } && return 0; done; return 1; }
+has() { for s in "${steps[@]}"; do { [ "$s" = "$1" ] || { [ "$s" = all ] && [[ " quality sweep ncu " != *" $1 "* ]]; }; } && return 0; done; return 1; }
 say() { echo "=== $* ($(date +%T))" | tee -a "$LOG"; }
 status=0
 # the segment-op v2 kernels run only where this tree has them (ESWN_SEG_VARIANT in the host code)
@@ -64,7 +64,8 @@ run_pytest() {
     tests/test_determinism.py tests/test_fuzz.py tests/test_inputs_unmodified.py tests/test_compile.py
     tests/test_nn.py tests/test_edge_set.py tests/test_graphs.py tests/test_triton_radius_screen.py"
   if [ -n "${PYTEST_ARGS:-}" ]; then read -r -a args <<< "$PYTEST_ARGS"
-  else args=(-n ${PYTEST_WORKERS:-12} -k "cuda or test_triton or test_weave_fused" $GPU_TESTS); fi
+  else args=(-n ${PYTEST_WORKERS:-12} -k "cuda or test_triton or test_weave_fused"
+             ${PYTEST_FILES:-$GPU_TESTS}); fi
   timeout ${PYTEST_TIMEOUT:-420} python -m pytest -v -p no:cacheprovider --tb=short -rfE \
     "${args[@]}" > "$OUT/pytest.log" 2>&1; rc=$?
   grep -E "^(FAILED|ERROR)| FAILED | ERROR |passed|failed" "$OUT/pytest.log" | tail -40 | tee -a "$LOG"
@@ -144,7 +145,9 @@ wait_bg "$pytest_pid" pytest
 # the timed steps get the card to themselves
 if has bench || has tune; then wait_bg "$quality_pid" quality; quality_pid=; fi
 
-if has bench; then
+# BENCH_PARTS: the parts of the bench step to run (default all four)
+part() { [[ " ${BENCH_PARTS:-ops train radius memory} " == *" $1 "* ]]; }
+if has bench && part ops; then
   say "bench: ops"
   timeout 240 python benchmarks/ops_gpu.py --out "$J" 2>&1 | grep -v '^{' | tee -a "$LOG"
   if $HAS_SEG_V2; then  # each variant for every op: the figures behind the per-op default
@@ -154,17 +157,50 @@ if has bench; then
       ESWN_SEG_VARIANT=$v timeout 240 python benchmarks/ops_gpu.py --out "$J/seg_$v" 2>&1 | grep -v '^{' | tee -a "$LOG"
     done
   fi
+fi
+if has bench && part train; then
   say "bench: training step"
   timeout 300 python benchmarks/train_step.py --profile --out "$J" 2>&1 | grep -v "^{" | tee -a "$LOG"
+  if grep -q ESWN_FUSED_DOT eswn_ops/triton/_weave_kernels.py; then  # the default's evidence
+    say "bench: training step, fused products in FMA (ESWN_FUSED_DOT=ieee)"
+    mkdir -p "$J/dot_ieee"
+    ESWN_FUSED_DOT=ieee timeout 200 python benchmarks/train_step.py --backends triton \
+      --out "$J/dot_ieee" 2>&1 | grep -v "^{" | tee -a "$LOG"
+  fi
+fi
+if has bench && part radius; then
   say "bench: radius"
   timeout 240 python benchmarks/radius_gpu.py --profile --out "$J" 2>&1 | grep -v '^{' | tee -a "$LOG"
   say "bench: radius, CUDA v1 kernels (ESWN_RADIUS_VARIANT=old)"
   mkdir -p "$J/radius_old"
   ESWN_RADIUS_VARIANT=old timeout 120 python benchmarks/radius_gpu.py --backends compiled \
     --out "$J/radius_old" 2>&1 | grep -v '^{' | tee -a "$LOG"
+fi
+if has bench && part memory; then
   say "bench: memory (Table 3)"
   timeout 300 python benchmarks/memory.py --device cuda --sizes 256 512 1024 --batch 2 \
     --out "$J" 2>&1 | tail -20 | tee -a "$LOG"
+fi
+if has sweep && $HAS_SEG_V2; then  # not part of "all": the v2 segment kernels' warp share
+  for t in ${SWEEP_ROWS:-256 512 2048}; do
+    say "sweep: ops, ESWN_SEG_VARIANT=v2 ESWN_SEG_V2_ROWS_PER_WARP=$t"
+    mkdir -p "$J/rows_$t"
+    ESWN_SEG_VARIANT=v2 ESWN_SEG_V2_ROWS_PER_WARP=$t timeout 120 python benchmarks/ops_gpu.py \
+      --backends compiled --out "$J/rows_$t" 2>&1 | grep -v '^{' | tee -a "$LOG"
+  done
+fi
+if has ncu; then  # not part of "all": Nsight Compute on the radius screen, where it may run
+  say "ncu: radius_screen_kernel (one launch)"
+  if command -v ncu > /dev/null; then
+    timeout ${NCU_TIMEOUT:-90} ncu --kernel-name regex:radius_screen_kernel --launch-count 1 \
+      --section SpeedOfLight --section Occupancy --section WarpStateStats \
+      --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
+      python benchmarks/radius_gpu.py --backends compiled --repeats 1 --out "$OUT/ncu_tmp" \
+      > "$OUT/ncu.log" 2>&1
+    echo "ncu exit $?" | tee -a "$LOG"; grep -v "^==PROF==" "$OUT/ncu.log" | tail -120 >> "$LOG"
+  else
+    echo "ncu: not installed" | tee -a "$LOG"
+  fi
 fi
 if has tune; then
   say "tune: Triton segment-op tiles"

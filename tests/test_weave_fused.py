@@ -317,6 +317,42 @@ def test_nodes_per_step(first, mode):
     assert_same(ref, got, torch.float64)
 
 
+@pytest.mark.parametrize("P,N", [(1, 1), (64, 65), (128, 3), (129, 64), (300, 130)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sum_rows_matches_torch_and_repeats(P, N, dtype, monkeypatch):
+    """The weight-gradient reduction (two launches past _SUM_CHUNK rows: chunk sums, then
+    their sum) equals the column sums, and is bitwise identical run to run."""
+    g = torch.Generator().manual_seed(P * 1000 + N)
+    part = torch.randn(P, N, generator=g, dtype=dtype).to(DEV)
+    keep = part.clone()
+    for chunk in (128, 16):
+        monkeypatch.setattr(W, "_SUM_CHUNK", chunk)
+        got = W._sum_rows(part, P, N, dtype)
+        torch.testing.assert_close(got, part.sum(0), **tol(dtype))
+        assert torch.equal(got, W._sum_rows(part, P, N, dtype))
+    assert torch.equal(part, keep)
+
+
+@pytest.mark.parametrize("first,mode", CASES, ids=CASE_IDS)
+def test_chunked_weight_sums(first, mode, monkeypatch):
+    """The layer with the weight partials summed in chunks of 4 rows (the two-launch path that
+    the benchmark size takes: 4096 partials in chunks of 128)."""
+    monkeypatch.setattr(W, "_SUM_CHUNK", 4)
+    ref, got = run_both(first, mode, torch.float64, seed=17)
+    assert_same(ref, got, torch.float64)
+
+
+def test_dot_precision_setting(monkeypatch):
+    from eswn_ops.triton import _weave_kernels as K
+
+    for v in ("tf32x3", "ieee"):
+        monkeypatch.setenv("ESWN_FUSED_DOT", v)
+        assert K._dot_precision() == v
+    monkeypatch.setenv("ESWN_FUSED_DOT", "tf32")
+    with pytest.raises(ValueError, match="ESWN_FUSED_DOT"):
+        K._dot_precision()
+
+
 def test_config_from_json(tmp_path, monkeypatch):
     assert W.config_from_json('{"fwd_warps": 1, "b2_programs": 256}') == dict(
         fwd_warps=1, b2_programs=256)

@@ -24,19 +24,38 @@ by a second kernel: no atomics, results bit-identical run to run.
 """
 from __future__ import annotations
 
+import os
+
 import triton
 import triton.language as tl
 
 from eswn_ops.triton._utils import argmax_take, argmax_tile, seg_bounds, seg_rows
 
 
+def _dot_precision() -> str:
+    v = os.environ.get("ESWN_FUSED_DOT", "tf32x3")
+    if v not in ("tf32x3", "ieee"):
+        raise ValueError(f'ESWN_FUSED_DOT must be "tf32x3" or "ieee", got {v!r}')
+    return v
+
+
+# The fp32 products of the segment kernels (rows x 16-32 channels times 16-32 x 16-32
+# weights, ten per row in seg_b2): "tf32x3" runs them on the tensor cores as three TF32
+# products (hi*hi + hi*lo + lo*hi, each operand split into a TF32 head and tail), accurate to
+# ~1e-6 relative, i.e. fp32 accuracy; "ieee" is Triton's FMA lowering, which made seg_b2
+# issue bound (2.9-3.3 ms per step on the H100 / H200 at every warp, program and node
+# setting tried, 2026-12-21). Read once at import (ESWN_FUSED_DOT); both are deterministic.
+DOT_PRECISION = tl.constexpr(_dot_precision())
+
+
 @triton.jit
 def _mm(a, b, IS_F64: tl.constexpr):
-    """a (M, K) @ b (K, N): tl.dot without TF32 for fp32; a broadcast multiply-sum for fp64."""
+    """a (M, K) @ b (K, N): tl.dot at DOT_PRECISION for fp32; a broadcast multiply-sum for
+    fp64."""
     if IS_F64:
         r = tl.sum(a[:, :, None] * b[None, :, :], axis=1)
     else:
-        r = tl.dot(a, b, input_precision="ieee")
+        r = tl.dot(a, b, input_precision=DOT_PRECISION)
     return r
 
 
@@ -768,18 +787,23 @@ def seg_b2_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, 
 # backward 4: fixed-order sum of per-program partials
 # ------------------------------------------------------------------------------------------
 @triton.jit
-def sum_rows_kernel(p_ptr, out_ptr, P, N, BLOCK_P: tl.constexpr, BLOCK_N: tl.constexpr):
-    """out[i] = sum over q of p[q, i]: tiles of BLOCK_P rows, each reduced by tl.sum and
-    added in row order (a fixed order, so identical run to run)."""
+def sum_rows_kernel(p_ptr, out_ptr, P, N, R, BLOCK_P: tl.constexpr, BLOCK_N: tl.constexpr):
+    """out[s, i] = sum over rows q in [s R, min(s R + R, P)) of p[q, i], for the column block
+    program_id(0) and the row chunk s = program_id(1): tiles of BLOCK_P rows, each reduced by
+    tl.sum and added in row order (a fixed order, so identical run to run). Launched twice
+    (weave._sum_rows): the P partial rows in chunks of R, then the chunks' sums."""
     i = tl.program_id(0).to(tl.int64) * BLOCK_N + tl.arange(0, BLOCK_N)
+    s = tl.program_id(1).to(tl.int64)
     m = i < N
+    lo = s * R
+    hi = tl.minimum(lo + R, P)
     acc = tl.zeros([BLOCK_N], p_ptr.dtype.element_ty)
-    for q in range(0, P, BLOCK_P):
+    for q in range(lo, hi, BLOCK_P):
         rows = q + tl.arange(0, BLOCK_P)
         t = tl.load(p_ptr + rows.to(tl.int64)[:, None] * N + i[None, :],
-                    mask=(rows < P)[:, None] & m[None, :], other=0.0)
+                    mask=(rows < hi)[:, None] & m[None, :], other=0.0)
         acc += tl.sum(t, axis=0)
-    tl.store(out_ptr + i, acc.to(out_ptr.dtype.element_ty), mask=m)
+    tl.store(out_ptr + s * N + i, acc.to(out_ptr.dtype.element_ty), mask=m)
 
 
 # ------------------------------------------------------------------------------------------

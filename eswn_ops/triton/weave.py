@@ -68,6 +68,38 @@ CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 2048,
           "b2_warps": 1, "node_warps": 1, "fwd_nodes": 4, "b1_nodes": 4, "b2_nodes": 2}
 
 
+def _sum_rows(part: Tensor, P: int, N: int, dtype) -> Tensor:
+    """Column sums of the (P, N) per-program partials in a fixed order, in two launches:
+    chunks of _SUM_CHUNK rows, then the chunks. One launch over the whole height had only
+    cdiv(N, 64) programs (21 for the weights of a C = 16 layer) walking P = 4096 rows one
+    tile after another: 131 us per layer on the H100 (2026-12-21), against ~7 us to read
+    the 21 MB once."""
+    BLK, BP = 64, 64
+    cols = _utils.cdiv(N, BLK)
+    out = torch.empty((N,), dtype=dtype, device=part.device)
+    if P <= _SUM_CHUNK:
+        K.sum_rows_kernel[(cols, 1)](part, out, P, N, _SUM_CHUNK, BLOCK_P=BP, BLOCK_N=BLK)
+        return out
+    S = _utils.cdiv(P, _SUM_CHUNK)
+    tmp = torch.empty((S, N), dtype=part.dtype, device=part.device)
+    K.sum_rows_kernel[(cols, S)](part, tmp, P, N, _SUM_CHUNK, BLOCK_P=BP, BLOCK_N=BLK)
+    R2 = _utils.cdiv(S, BP) * BP
+    K.sum_rows_kernel[(cols, 1)](tmp, out, S, N, R2, BLOCK_P=BP, BLOCK_N=BLK)
+    return out
+
+
+# Rows per chunk of the first sum_rows launch (a multiple of its 64-row tile): 4096 partials
+# -> 32 chunks, 672 programs for a C = 16 layer.
+_SUM_CHUNK = 128
+
+
+def _bn_tile(BC: int) -> int:
+    """Rows per step of the one-program BatchNorm reductions (bn_stats, bn_bwd) at 8 warps:
+    ~32 values per thread and tensor. At 128 rows their 2 x 1024 partials took 8 dependent
+    steps per pass and stream: 31 us (bn_stats) and 48 us (bn_bwd) per layer on the H100."""
+    return max(16, min(1024, 8192 // BC))
+
+
 def config_from_json(text: str) -> dict:
     """The CONFIG keys of a JSON object (text, or the path of a file holding it), checked:
     known keys only, positive ints, powers of two for block_r, the warp counts and the nodes
@@ -253,7 +285,7 @@ class _WeaveFn(torch.autograd.Function):
             mom_a=0.0 if bn_a.momentum is None else float(bn_a.momentum),
             mom_b=0.0 if bn_b.momentum is None else float(bn_b.momentum),
             TRAIN=train, UPDATE=upd, MOMN_A=bn_a.momentum is None,
-            MOMN_B=bn_b.momentum is None, IS_F64=f64, BP=128, BC=BC)
+            MOMN_B=bn_b.momentum is None, IS_F64=f64, BP=_bn_tile(BC), BC=BC, num_warps=8)
         # 4. normalisation + PReLU, in place
         BLOCK_E = 64
         K.bn_apply_kernel[(_utils.cdiv(E, BLOCK_E), 2)](
@@ -317,7 +349,8 @@ class _WeaveFn(torch.autograd.Function):
         gbn = torch.empty((2, 2, COUT), dtype=dt, device=dev)
         gpw = torch.empty((1,), dtype=dt, device=dev)
         K.bn_bwd_kernel[(1,)](part1, PA, PB, stat, bnaw, bnbw, coef, gbn, gpw, row_ptr, col_ptr,
-                              NA, NB, E, COUT, TRAIN=train, IS_F64=f64, BP=128, BC=BC)
+                              NA, NB, E, COUT, TRAIN=train, IS_F64=f64, BP=_bn_tile(BC), BC=BC,
+                              num_warps=8)
         # 3. main gradient pass
         G = CONFIG["b2_nodes"]
         npp2 = _npp(max(NA, NB), CONFIG["b2_programs"], G)
@@ -342,10 +375,7 @@ class _WeaveFn(torch.autograd.Function):
             OFF_E, OFF_O, MODE=mode, IS_F64=f64, G=G, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
             num_warps=CONFIG["b2_warps"])
         # 4. weight gradients
-        gw = torch.empty((NW,), dtype=dt, device=dev)
-        BLK = 64
-        K.sum_rows_kernel[(_utils.cdiv(NW, BLK),)](part2, gw, PA2 + PB2, NW, BLOCK_P=64,
-                                                   BLOCK_N=BLK)
+        gw = _sum_rows(part2, PA2 + PB2, NW, dt)
         o = 0
         gw1 = gw[o:o + CMID * CIN].view(CMID, CIN)
         o += CMID * CIN
