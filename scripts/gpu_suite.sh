@@ -54,6 +54,18 @@ run_selfchecks() {
     echo "selfcheck $evs $args: exit $rc ($(tail -1 "$OUT/selfcheck.log"))" | tee -a "$LOG"
     [ $rc -eq 0 ] || status=1
   done
+  if [ -f tests/cuda_radius_fill_check.py ]; then  # the fill paths' distances, bit for bit
+    local fc="$OUT/radius_fill.pt"
+    timeout 60 python tests/cuda_radius_fill_check.py save "$fc" >> "$OUT/selfcheck.log" 2>&1 \
+      || status=1
+    for evs in ESWN_RADIUS_MASK_BYTES=0 ESWN_RADIUS_VARIANT=old; do
+      env $evs timeout 60 python tests/cuda_radius_fill_check.py compare "$fc" \
+        >> "$OUT/selfcheck.log" 2>&1; rc=$?
+      echo "radius fill check $evs: exit $rc ($(tail -1 "$OUT/selfcheck.log"))" | tee -a "$LOG"
+      [ $rc -eq 0 ] || status=1
+    done
+    rm -f "$fc"
+  fi
 }
 
 run_pytest() {

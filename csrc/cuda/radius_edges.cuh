@@ -31,8 +31,10 @@
 //    the non-finite flags (before any output is allocated).
 // 4. Fill, rows covered by the bitmask: radius_mask_fill_kernel, warp per row, walks the row's
 //    words (popcount prefix sums), stages the set bits' columns in shared memory and writes the
-//    edges 32 at a time (one lane per edge), dist = sqrt(lane_d2) == sqrt(warp_d2): the same bits
-//    the v1 kernel wrote. Positions incl[n] - hits[n] + rank: ascending dst, canonical order.
+//    edges 32 at a time; the warp computes their distances 4 at a time (8 lanes an edge, the A
+//    row in registers; radius_screen.cuh), dist = sqrt(warp_d2): the same bits the v1 kernel
+//    wrote (tests/cuda_radius_fill_check.py compares the fill paths bit for bit on the card).
+//    Positions incl[n] - hits[n] + rank: ascending dst, canonical order.
 // 5. Fill, rows past the bitmask budget: the same screen kernel again (FILL = true; same tiles,
 //    same instructions in the same order, so the same accumulators and the same decisions), over
 //    the tiles holding such rows only (blocks blk_begin..), writing at incl - hits + slot offset +
@@ -101,6 +103,10 @@
 //   Total ~0.5-0.7 ms (4-6x faster than cdist; target <= 0.99 ms). The biggest unknown is the
 //   mma.sync TF32 rate of H100 (if it is 2x the A100 per-SM rate, shared memory binds as above;
 //   if it is the A100 rate, ~1024 FLOP/clk/SM: screen ~0.4 ms, total ~0.8 ms).
+//   Measured (H100, 2026-12-21, benchmarks/NOTES.md): 1.46 ms wall; screen 0.69 ms, mask fill
+//   0.245 ms (one lane per edge: each warp load touched 32 rows), the Python-side isfinite
+//   kernels 0.12 ms. Since then the fill computes 4 edges a step with 8 lanes each (predicted
+//   ~0.05 ms) and the wrapper leaves the value checks to the op.
 //
 // Why v1 took 4.96 ms (from its code and ptxas -v; not profiled): two full GEMM passes; the
 // tile kernel capped at 128 registers (64 accumulators + 32 prefetch registers + fragments)

@@ -11,7 +11,8 @@
 //                      counts and (for the rows the bitmask budget covers) the hit bitmask
 //   radius_row_inplace_kernel  per-row hits / kept, slot counts -> within-row slot offsets
 //   radius_mask_fill_kernel    rows covered by the bitmask: warp per row, read the bits, write
-//                      the edges in ascending dst with dist = sqrt(lane_d2)
+//                      the edges in ascending dst with dist = sqrt(warp_d2), the warp computing
+//                      4 edges' distances at a time (coalesced B rows, A row in registers)
 //   radius_screen_kernel<FILL=true>   rows past the bitmask budget: the identical screen again
 //                      (same code, same tile, same instruction order, so the same decisions),
 //                      writing their edges
@@ -478,14 +479,174 @@ __global__ void radius_row_inplace_kernel(int* __restrict__ slot_cp, RadiusMeta 
 // ---- fill from the bitmask -----------------------------------------------------------------
 
 constexpr int kMFWarps = 8;
+constexpr int kMFK = 8;  // 32-float chunks of the A row a lane keeps in registers: D <= 256
+
+// Why the edges' distances are computed by the warp together, not one edge per lane: the
+// first version gave each edge to one lane (lane_d2), which streamed its own 960-byte B row
+// with float4 loads while the 31 other lanes streamed 31 other rows, so every warp load touched
+// 32 cache lines (L1 wavefront bound), and every lane re-read the A row: 245 us of GPU time on
+// the H100 at the benchmark size (B = 8, N = M = 4096, D = 240, 1.05 M edges), against ~20 us
+// to write the 21 MB of output. Now the warp takes 4 edges per step (4 independent rows in
+// flight), reads each B row coalesced, keeps the lane's A values in registers for the whole
+// row (D <= 32 kMFK; larger D reloads them from L1 per step), and does warp_d2's own
+// arithmetic: canonical lane c (of 32) sums d = c, c+32, ... with fma in ascending d, then the
+// xor tree 1, 2, 4, 8, 16, with lane_d2's intrinsics (nothing contracted or reassociated).
+// Elements past D are loaded as 0 on both sides: fma(0, 0, p) = p for the p >= +0 of a sum of
+// squares (no flush to zero in this build), so no chain needs a branch and the bits are
+// lane_d2's. Predicted at the benchmark size (not measured): ~45-60 us, bound by L1 (1 GB of B
+// rows: 30 sectors, ~11.5 line accesses per edge as every other 960-byte row straddles lines)
+// and by issue (VEC4 SASS: 116 instructions per 4-edge step, ~35 per edge with the row's word
+// scan), assuming the 8 warps of a block (8 consecutive rows, the same ~32 B rows) share those
+// rows in L1, so that L2 sees ~1/8 of the 1 GB.
+
+// v = *p where ok, else v = zeros (ldg*_or0) or v unchanged (ldg4_if): predicated
+// ld.global.nc, no branch. With __ldg under an `if` the compiler gave each load its own block,
+// recomputed the row address in each and issued the loads one after another. The VEC4 resident
+// path uses ldg4_if on registers zeroed once per kernel: a lane's predicates there depend only
+// on D and the lane, so a register it never loads stays 0 (the zero fill cost 2 movs per float4
+// per step). Read-only data: no memory clobber needed.
+__device__ __forceinline__ float4 ldg4_or0(const float4* p, bool ok) {
+  float4 v;
+  asm("{\n\t.reg .pred q;\n\tsetp.ne.b32 q, %5, 0;\n\t"
+      "mov.b32 %0, 0;\n\tmov.b32 %1, 0;\n\tmov.b32 %2, 0;\n\tmov.b32 %3, 0;\n\t"
+      "@q ld.global.nc.v4.f32 {%0, %1, %2, %3}, [%4];\n\t}"
+      : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w)
+      : "l"(p), "r"(static_cast<int>(ok)));
+  return v;
+}
+__device__ __forceinline__ void ldg4_if(float4& v, const float4* p, bool ok) {
+  asm("{\n\t.reg .pred q;\n\tsetp.ne.b32 q, %5, 0;\n\t"
+      "@q ld.global.nc.v4.f32 {%0, %1, %2, %3}, [%4];\n\t}"
+      : "+f"(v.x), "+f"(v.y), "+f"(v.z), "+f"(v.w)
+      : "l"(p), "r"(static_cast<int>(ok)));
+}
+__device__ __forceinline__ float ldg_or0(const float* p, bool ok) {
+  float v;
+  asm("{\n\t.reg .pred q;\n\tsetp.ne.b32 q, %2, 0;\n\tmov.b32 %0, 0;\n\t"
+      "@q ld.global.nc.f32 %0, [%1];\n\t}"
+      : "=f"(v)
+      : "l"(p), "r"(static_cast<int>(ok)));
+  return v;
+}
+
+// VEC4 (D % 4 == 0, 16-byte aligned rows): 8 lanes per edge, 4 edges per step. Lane q = lane % 8
+// of group lane / 8 does the work of canonical lanes 4q .. 4q+3: the float4 at d = 32 j + 4 q
+// holds their j-th elements, so a group reads 128 contiguous bytes of its B row per load (a warp
+// load: 4 rows x 128 B) and a lane's A values take 4 kMFK registers. Tree: xor 1 and 2 inside
+// the lane, 4, 8, 16 as lane xor 1, 2, 4 (within the group); after each level the two lanes of
+// a pair hold the same sum (fp32 addition is commutative), as in warp_d2.
+
+// v[j] = the float4 at row + 32 j where 32 j < rem, else 0 (KEEP: unchanged); row = B or A
+// row + c0 + 4 q, rem = D - c0 - 4 q. One base pointer: the loads take immediate offsets.
+template <bool KEEP = false>
+__device__ __forceinline__ void mf_load4(const float* __restrict__ row, int rem,
+                                         float4 (&v)[kMFK]) {
+  const float4* r4 = reinterpret_cast<const float4*>(row);
+#pragma unroll
+  for (int j = 0; j < kMFK; ++j) {
+    if constexpr (KEEP)
+      ldg4_if(v[j], r4 + 8 * j, 32 * j < rem);
+    else
+      v[j] = ldg4_or0(r4 + 8 * j, 32 * j < rem);
+  }
+}
+
+__device__ __forceinline__ void mf_acc4(const float4 (&a)[kMFK], const float4 (&b)[kMFK],
+                                        float (&p)[4]) {
+#pragma unroll
+  for (int j = 0; j < kMFK; ++j) {
+    float t;
+    t = __fsub_rn(a[j].x, b[j].x);
+    p[0] = __fmaf_rn(t, t, p[0]);
+    t = __fsub_rn(a[j].y, b[j].y);
+    p[1] = __fmaf_rn(t, t, p[1]);
+    t = __fsub_rn(a[j].z, b[j].z);
+    p[2] = __fmaf_rn(t, t, p[2]);
+    t = __fsub_rn(a[j].w, b[j].w);
+    p[3] = __fmaf_rn(t, t, p[3]);
+  }
+}
+
+// warp_d2 of the group's edge (B row brow), in the group's 8 lanes. resident: ar holds the
+// lane's A values (D <= 32 kMFK) and bv the zeros of the elements the lane never loads; else
+// ar and bv are the scratch for each 32 kMFK chunk.
+__device__ __forceinline__ float mf_d2_vec4(const float* __restrict__ arow,
+                                            const float* __restrict__ brow, int D, int q,
+                                            bool resident, float4 (&ar)[kMFK],
+                                            float4 (&bv)[kMFK]) {
+  float p[4] = {0.f, 0.f, 0.f, 0.f};
+  if (resident) {
+    mf_load4<true>(brow + 4 * q, D - 4 * q, bv);
+    mf_acc4(ar, bv, p);
+  } else {
+#pragma unroll 1
+    for (int c0 = 0; c0 < D; c0 += 32 * kMFK) {
+      mf_load4(arow + c0 + 4 * q, D - c0 - 4 * q, ar);
+      mf_load4(brow + c0 + 4 * q, D - c0 - 4 * q, bv);
+      mf_acc4(ar, bv, p);
+    }
+  }
+  float s = __fadd_rn(__fadd_rn(p[0], p[1]), __fadd_rn(p[2], p[3]));  // xor 1, 2
+#pragma unroll
+  for (int o = 1; o < 8; o <<= 1) s = __fadd_rn(s, __shfl_xor_sync(kFullMask, s, o));
+  return s;
+}
+
+// Scalar (any D, any alignment): warp_d2's own layout, lane l loads b[l + 32 j] (128 B per warp
+// load), 4 edges per step, the xor tree on each of them.
+
+// v[j] = row[32 j] where 32 j < rem, else 0 (row = B or A row + c0 + lane, rem = D - c0 - lane).
+__device__ __forceinline__ void mf_load1(const float* __restrict__ row, int rem,
+                                         float (&v)[kMFK]) {
+#pragma unroll
+  for (int j = 0; j < kMFK; ++j) v[j] = ldg_or0(row + 32 * j, 32 * j < rem);
+}
+
+// w[u] = warp_d2 of edge u (B row brow[u]), in all lanes; ar as in mf_d2_vec4 (the B loads
+// zero-fill: 32 registers kept across the row loop would spill here).
+__device__ __forceinline__ void mf_d2_scalar(const float* __restrict__ arow,
+                                             const float* const (&brow)[4], int D, int lane,
+                                             bool resident, float (&ar)[kMFK], float (&w)[4]) {
+  float p[4] = {0.f, 0.f, 0.f, 0.f};
+  auto chunk = [&](int c0) {
+    float bv[4][kMFK];
+#pragma unroll
+    for (int u = 0; u < 4; ++u) mf_load1(brow[u] + c0 + lane, D - c0 - lane, bv[u]);
+#pragma unroll
+    for (int u = 0; u < 4; ++u)
+#pragma unroll
+      for (int j = 0; j < kMFK; ++j) {
+        const float t = __fsub_rn(ar[j], bv[u][j]);
+        p[u] = __fmaf_rn(t, t, p[u]);
+      }
+  };
+  if (resident) {
+    chunk(0);
+  } else {
+#pragma unroll 1
+    for (int c0 = 0; c0 < D; c0 += 32 * kMFK) {
+      mf_load1(arow + c0 + lane, D - c0 - lane, ar);
+      chunk(c0);
+    }
+  }
+#pragma unroll
+  for (int o = 1; o < 32; o <<= 1)
+#pragma unroll
+    for (int u = 0; u < 4; ++u) p[u] = __fadd_rn(p[u], __shfl_xor_sync(kFullMask, p[u], o));
+#pragma unroll
+  for (int u = 0; u < 4; ++u) w[u] = p[u];
+}
 
 // Rows n < n_cov, one warp per row: the row's words (4 per column tile, ascending columns) are
 // read 32 at a time; a warp prefix sum of their popcounts gives every set bit its rank, the
-// bits' column offsets go to a per-warp list, and the lanes take the list 32 edges at a time
-// (dist = sqrt(lane_d2), the canonical distance). Positions incl[n] - hits[n] + rank: the edges
-// of a row come out in ascending dst, exactly hits[n] of them.
+// bits' column offsets go to a per-warp list, and the warp takes the list 32 edges at a time,
+// 4 per step; lane e keeps edge e's distance (sqrt(warp_d2), the canonical distance) and writes
+// the edge. Positions incl[n] - hits[n] + rank: the edges of a row come out in ascending dst,
+// exactly hits[n] of them. D < 2^24 on this path (radius_edges_cuda): int offsets in a row.
+// Min 2 blocks per SM (<= 128 registers): without it ptxas stayed near 80 registers and issued
+// a step's 8 B loads 1-4 at a time, each round trip exposed.
 template <bool VEC4>
-__global__ void __launch_bounds__(kMFWarps * 32)
+__global__ void __launch_bounds__(kMFWarps * 32, 2)
     radius_mask_fill_kernel(const float* __restrict__ xa, const float* __restrict__ xb,
                             RadiusMeta meta, int64_t n_cov, int64_t D,
                             const uint32_t* __restrict__ mask, const int64_t* __restrict__ hits,
@@ -496,6 +657,15 @@ __global__ void __launch_bounds__(kMFWarps * 32)
   const int lane = threadIdx.x & 31;
   const int warp = threadIdx.x >> 5;
   uint16_t* my = list[warp];
+  const int Di = static_cast<int>(D);
+  const bool resident = Di <= 32 * kMFK;
+  const int q = lane & 7;   // VEC4: lane within its group
+  const int g = lane >> 3;  // VEC4: the group: edge i + g of step i
+  float4 a4[kMFK];  // VEC4: the lane's A values (resident) or scratch
+  float4 b4[kMFK];  // VEC4: the B loads; zeros where the resident path never loads
+  float a1[kMFK];   // scalar: the lane's A values (resident) or scratch
+#pragma unroll
+  for (int j = 0; j < kMFK; ++j) b4[j] = make_float4(0.f, 0.f, 0.f, 0.f);
   for (int64_t n = static_cast<int64_t>(blockIdx.x) * kMFWarps + warp; n < n_cov;
        n += static_cast<int64_t>(gridDim.x) * kMFWarps) {
     const int64_t h = hits[n];
@@ -504,12 +674,18 @@ __global__ void __launch_bounds__(kMFWarps * 32)
     const int64_t nl = n - meta.pa[b];
     const int64_t b0 = meta.pb[b];
     const int64_t tcn = meta.tc[b];
-    const int64_t W = kSWords * tcn;
+    const int W = static_cast<int>(kSWords * tcn);  // M_pair < 2^31: W < 2^26
     const uint32_t* rowm = mask + kSWords * (meta.slot[b] + nl * tcn);
     const float* arow = xa + n * D;
     const int64_t pos0 = incl[n] - h;
+    if (resident) {
+      if constexpr (VEC4)
+        mf_load4(arow + 4 * q, Di - 4 * q, a4);
+      else
+        mf_load1(arow + lane, Di - lane, a1);
+    }
     int64_t run = 0;
-    for (int64_t c0 = 0; c0 < W && run < h; c0 += 32) {
+    for (int c0 = 0; c0 < W && run < h; c0 += 32) {
       const uint32_t word = c0 + lane < W ? rowm[c0 + lane] : 0u;
       const int cnt = __popc(word);
       int inc = cnt;
@@ -520,21 +696,60 @@ __global__ void __launch_bounds__(kMFWarps * 32)
       }
       const int T = __shfl_sync(kFullMask, inc, 31);
       if (T == 0) continue;  // uniform
-      int p = inc - cnt;
-      uint32_t x = word;
-      while (x) {
-        const int bit = __ffs(x) - 1;
-        x &= x - 1;
-        my[p++] = static_cast<uint16_t>(lane * 32 + bit);
+      // my[0 .. T): the set bits' column offsets, ascending. Bits crowded into few words (the
+      // benchmark's ~32 hits of a row sit in 1-2 words) go word by word, a lane per bit, rather
+      // than up to 32 iterations of the lane holding them; scattered bits go lane by lane.
+      uint32_t nz = __ballot_sync(kFullMask, word != 0u);
+      const int most = static_cast<int>(__reduce_max_sync(kFullMask, static_cast<unsigned>(cnt)));
+      if (__popc(nz) < most) {
+        while (nz) {  // uniform
+          const int wl = __ffs(nz) - 1;
+          nz &= nz - 1;
+          const uint32_t wv = __shfl_sync(kFullMask, word, wl);
+          const int at = __shfl_sync(kFullMask, inc - cnt, wl);
+          if ((wv >> lane) & 1u)
+            my[at + __popc(wv & ((1u << lane) - 1u))] = static_cast<uint16_t>(wl * 32 + lane);
+        }
+      } else {
+        int p = inc - cnt;
+        uint32_t x = word;
+        while (x) {
+          const int bit = __ffs(x) - 1;
+          x &= x - 1;
+          my[p++] = static_cast<uint16_t>(lane * 32 + bit);
+        }
       }
       __syncwarp();
-      for (int e = lane; e < T; e += 32) {
-        const int64_t m = b0 + c0 * 32 + my[e];
-        const float w = lane_d2<VEC4>(arow, xb + m * D, D);
-        const int64_t pos = pos0 + run + e;
-        src[pos] = n;
-        dst[pos] = m;
-        dist[pos] = __fsqrt_rn(w);
+      const int64_t col0 = b0 + static_cast<int64_t>(c0) * 32;
+      for (int e0 = 0; e0 < T; e0 += 32) {
+        const int ne = min(T - e0, 32);
+        // lanes past ne repeat the last edge: computed in the last step, never written
+        const int col = my[e0 + min(lane, ne - 1)];
+        float mine = 0.f;
+        for (int i = 0; i < ne; i += 4) {  // edges i .. i+3 (uniform)
+          if constexpr (VEC4) {
+            const int64_t m = col0 + __shfl_sync(kFullMask, col, i + g);
+            const float w = mf_d2_vec4(arow, xb + m * D, Di, q, resident, a4, b4);
+            const float v = __shfl_sync(kFullMask, w, (lane & 3) * 8);  // edge i + lane % 4
+            if ((lane >> 2) == (i >> 2)) mine = v;
+          } else {
+            const float* br[4];
+#pragma unroll
+            for (int u = 0; u < 4; ++u)
+              br[u] = xb + (col0 + __shfl_sync(kFullMask, col, i + u)) * D;
+            float w[4];
+            mf_d2_scalar(arow, br, Di, lane, resident, a1, w);
+#pragma unroll
+            for (int u = 0; u < 4; ++u)
+              if (lane == i + u) mine = w[u];
+          }
+        }
+        if (lane < ne) {
+          const int64_t pos = pos0 + run + e0 + lane;
+          src[pos] = n;
+          dst[pos] = col0 + col;
+          dist[pos] = __fsqrt_rn(mine);
+        }
       }
       __syncwarp();  // the list is rewritten for the next words
       run += T;
