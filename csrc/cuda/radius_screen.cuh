@@ -497,7 +497,8 @@ constexpr int kMFK = 8;  // 32-float chunks of the A row a lane keeps in registe
 // rows: 30 sectors, ~11.5 line accesses per edge as every other 960-byte row straddles lines)
 // and by issue (VEC4 SASS: 116 instructions per 4-edge step, ~35 per edge with the row's word
 // scan), assuming the 8 warps of a block (8 consecutive rows, the same ~32 B rows) share those
-// rows in L1, so that L2 sees ~1/8 of the 1 GB.
+// rows in L1, so that L2 sees ~1/8 of the 1 GB. Measured (H100, 2026-12-21): 148.6 us, the
+// case of that assumption failing; next: stage a block's B rows in shared memory.
 
 // v = *p where ok, else v = zeros (ldg*_or0) or v unchanged (ldg4_if): predicated
 // ld.global.nc, no branch. With __ldg under an `if` the compiler gave each load its own block,

@@ -147,6 +147,9 @@ step with graphs).
 Measured (H100, 2026-12-21, commit d3c5f33, benchmarks/train_step.py): 14.63 ms per step,
 3.41x the torch composition (49.94 ms), 62.8 MiB peak (0.03 of the composition's); 11.9 ms of
 it GPU time, 8.9 ms of that in the fused segment kernels at the launch configuration of then.
+Later (H100, 2026-12-21, commit d688f25, the gradients reset each step): 13.91 ms, 4.45x; 6.84
+ms of GPU time, the rest host work outside the graphs (edge selection with its host reads,
+output layer, loss, autograd), which now bounds the step (benchmarks/NOTES.md).
 """
 from __future__ import annotations
 

@@ -42,9 +42,10 @@ def _dot_precision() -> str:
 # The fp32 products of the segment kernels (rows x 16-32 channels times 16-32 x 16-32
 # weights, ten per row in seg_b2): "tf32x3" runs them on the tensor cores as three TF32
 # products (hi*hi + hi*lo + lo*hi, each operand split into a TF32 head and tail), accurate to
-# ~1e-6 relative, i.e. fp32 accuracy; "ieee" is Triton's FMA lowering, which made seg_b2
-# issue bound (2.9-3.3 ms per step on the H100 / H200 at every warp, program and node
-# setting tried, 2026-12-21). Read once at import (ESWN_FUSED_DOT); both are deterministic.
+# ~1e-6 relative, i.e. fp32 accuracy; "ieee" is Triton's FMA lowering. Measured on the H100
+# (2026-12-21, benchmarks/NOTES.md): tf32x3 takes seg_b2 from 335 to 287 us per layer and
+# seg_fwd from 122 to 108 us, seg_b1 unchanged. Read once at import (ESWN_FUSED_DOT); both
+# are deterministic.
 DOT_PRECISION = tl.constexpr(_dot_precision())
 
 
