@@ -207,7 +207,7 @@ if has ncu; then  # not part of "all": Nsight Compute on the radius screen, wher
     timeout ${NCU_TIMEOUT:-90} ncu --kernel-name regex:radius_screen_kernel --launch-count 1 \
       --section SpeedOfLight --section Occupancy --section WarpStateStats \
       --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
-      python benchmarks/radius_gpu.py --backends compiled --repeats 1 --out "$OUT/ncu_tmp" \
+      python benchmarks/radius_gpu.py --backends compiled --out "$OUT/ncu_tmp" \
       > "$OUT/ncu.log" 2>&1
     echo "ncu exit $?" | tee -a "$LOG"; grep -v "^==PROF==" "$OUT/ncu.log" | tail -120 >> "$LOG"
   else

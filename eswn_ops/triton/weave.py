@@ -88,8 +88,8 @@ def _sum_rows(part: Tensor, P: int, N: int, dtype) -> Tensor:
     return out
 
 
-# Rows per chunk of the first sum_rows launch (a multiple of its 64-row tile): 4096 partials
-# -> 32 chunks, 672 programs for a C = 16 layer.
+# Rows per chunk of the first sum_rows launch (two of its 64-row tiles): 4096 partials -> 32
+# chunks, 672 programs for a C = 16 layer.
 _SUM_CHUNK = 128
 
 
