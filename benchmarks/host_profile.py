@@ -1,0 +1,118 @@
+"""Where the host time of one segment-op call goes at the training size (E = 262,144), where
+the ops are host-bound on the GPU (issue 5: the Triton ops at 1.5-2.5x the compiled ones).
+
+    python benchmarks/host_profile.py [--calls 300] [--ops segment_max softmax_perm ...]
+
+For each case: host microseconds per call (no GPU wait inside the loop; one sync at the end)
+of the public function on the compiled and on the Triton backend, of the Triton op body alone,
+and of the bare kernel launch; then a cProfile of the Triton public call (functions by own
+time), which names what the Python path spends beyond the launch.
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import os
+import pstats
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import eswn_ops  # noqa: E402
+from benchmarks.ops_gpu import graph  # noqa: E402
+
+
+def host_us(fn, n):
+    for _ in range(20):
+        fn()
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    t1 = time.perf_counter()
+    torch.cuda.synchronize()
+    return (t1 - t0) / n * 1e6
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--E", type=int, default=262144)
+    p.add_argument("--calls", type=int, default=300)
+    p.add_argument("--rows", type=int, default=22)
+    p.add_argument("--ops", nargs="+", default=None)
+    args = p.parse_args(argv)
+    dev = torch.device("cuda")
+    src, dst, row_ptr, col_perm, col_ptr, na = graph(args.E, 32, dev)
+    C = 16
+    x = torch.randn(args.E, C, device=dev)
+    w = torch.randn(C, C, device=dev)
+    b = torch.randn(C, device=dev)
+    cases = {
+        "segment_max": lambda: eswn_ops.segment_max(x, row_ptr),
+        "segment_max_perm": lambda: eswn_ops.segment_max(x, col_ptr, col_perm),
+        "linear_segment_max": lambda: eswn_ops.linear_segment_max(x, w, b, row_ptr),
+        "mean_gather_perm": lambda: eswn_ops.segment_mean_gather(x, col_ptr, col_perm),
+        "softmax": lambda: eswn_ops.segment_softmax(x, row_ptr),
+        "softmax_perm": lambda: eswn_ops.segment_softmax(x, col_ptr, col_perm),
+    }
+    names = args.ops or list(cases)
+    print(f"host us per call, E = {args.E}, C = {C} ({torch.cuda.get_device_name()}, "
+          f"torch {torch.__version__})")
+    with eswn_ops.trusted_indices():
+        for name in names:
+            fn = cases[name]
+            cells = {}
+            for be in ("compiled", "triton"):
+                with eswn_ops.backend(be):
+                    cells[be] = host_us(fn, args.calls)
+            print(f"  {name:<20} compiled {cells['compiled']:7.1f}  triton "
+                  f"{cells['triton']:7.1f}  ratio {cells['triton'] / cells['compiled']:5.2f}",
+                  flush=True)
+        # the bare launch of the segment_max kernel, as the op body makes it
+        import eswn_ops.triton._utils as U
+        import eswn_ops.triton.segment_max as smx
+
+        out = torch.empty(na, C, device=dev)
+        arg = torch.empty(na, C, dtype=torch.int64, device=dev)
+        SEGS, BR, BC, nw = U.seg_tile(smx.CONFIG["src"], C, args.E, na, False)
+        grid = (U.cdiv(na, SEGS), 1)
+
+        def raw():
+            return smx._segment_max_fwd[grid](
+                x, row_ptr, row_ptr, out, arg, na, args.E, C=C, HAS_PERM=False, IDX64=False,
+                SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC, num_warps=nw)
+
+        ck = raw()
+        print(f"  bare JITFunction launch (segment_max): {host_us(raw, args.calls):.1f}")
+        try:  # every bound argument, constexprs included, as JITFunction.run passes them
+            run = ck[(grid[0], grid[1], 1)]
+            full = (x, row_ptr, row_ptr, out, arg, na, args.E, C, False, False, SEGS, BR, BC)
+            print(f"  CompiledKernel launch (segment_max): "
+                  f"{host_us(lambda: run(*full), args.calls):.1f}")
+        except Exception as exc:  # noqa: BLE001 - a Triton without this entry point
+            print(f"  CompiledKernel launch: not measured ({type(exc).__name__}: {exc})")
+        print(f"  torch.empty x2: {host_us(lambda: (torch.empty(na, C, device=dev), torch.empty(na, C, dtype=torch.int64, device=dev)), args.calls):.1f}")
+        for name in names:
+            with eswn_ops.backend("triton"):
+                fn = cases[name]
+                for _ in range(20):
+                    fn()
+                torch.cuda.synchronize()
+                pr = cProfile.Profile()
+                pr.enable()
+                for _ in range(args.calls):
+                    fn()
+                pr.disable()
+                torch.cuda.synchronize()
+            s = io.StringIO()
+            pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(args.rows)
+            print(f"\n--- cProfile, triton {name}, {args.calls} calls (tottime)")
+            print("\n".join(s.getvalue().splitlines()[6:6 + args.rows + 2]))
+
+
+if __name__ == "__main__":
+    main()
