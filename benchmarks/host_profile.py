@@ -23,6 +23,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
+from benchmarks._timing import cuda_time  # noqa: E402
 from benchmarks.ops_gpu import graph  # noqa: E402
 
 
@@ -36,6 +37,20 @@ def host_us(fn, n):
     t1 = time.perf_counter()
     torch.cuda.synchronize()
     return (t1 - t0) / n * 1e6
+
+
+def kernel_us(fn, n=20):
+    """GPU time of fn's kernels per call (torch.profiler, device time summed)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as p:
+        for _ in range(n):
+            fn()
+        torch.cuda.synchronize()
+    # each kernel's time counted once: the self device time of every entry
+    return sum(e.self_device_time_total for e in p.key_averages()) / n
 
 
 def main(argv=None):
@@ -60,21 +75,25 @@ def main(argv=None):
         "softmax_perm": lambda: eswn_ops.segment_softmax(x, col_ptr, col_perm),
     }
     names = args.ops or list(cases)
+    print("host: us per call in a loop of calls (one sync at the end); iso: one call timed by "
+          "CUDA events from an idle GPU (as benchmarks/ops_gpu.py); gpu: its kernels' time "
+          "(profiler)")
     print(f"host us per call, E = {args.E}, C = {C} ({torch.cuda.get_device_name()}, "
           f"torch {torch.__version__})")
     with eswn_ops.trusted_indices():
         for name in names:
             fn = cases[name]
-            cells = {}
+            line = f"  {name:<20}"
             for be in ("compiled", "triton"):
                 with eswn_ops.backend(be):
-                    cells[be] = host_us(fn, args.calls)
-            print(f"  {name:<20} compiled {cells['compiled']:7.1f}  triton "
-                  f"{cells['triton']:7.1f}  ratio {cells['triton'] / cells['compiled']:5.2f}",
-                  flush=True)
+                    host = host_us(fn, args.calls)
+                    iso = 1e3 * cuda_time(fn)  # one call, GPU idle before it (ops_gpu.py)
+                    gpu = kernel_us(fn)
+                line += f" {be} host {host:6.1f} iso {iso:6.1f} gpu {gpu:6.1f} |"
+            print(line, flush=True)
         # the bare launch of the segment_max kernel, as the op body makes it
-        import eswn_ops.triton._utils as U
-        import eswn_ops.triton.segment_max as smx
+        U = sys.modules["eswn_ops.triton._utils"]
+        smx = sys.modules["eswn_ops.triton.segment_max"]  # the package exports the function
 
         out = torch.empty(na, C, device=dev)
         arg = torch.empty(na, C, dtype=torch.int64, device=dev)
