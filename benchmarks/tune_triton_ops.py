@@ -48,7 +48,10 @@ VARIANTS = {
              ("b4096 w4 r64", dict(budget=4096, num_warps=4, row_factor=1.5))],
 }
 LSM_VARIANTS = {
-    "src": [("b2048 w4", dict(budget=2048, num_warps=4)),
+    "src": [("b1024 w2 tf32x3", dict(dot="tf32x3")),
+            ("b512 w1", dict(budget=512, num_warps=1)),
+            ("b2048 w4 tf32x3", dict(budget=2048, num_warps=4, dot="tf32x3")),
+            ("b2048 w4", dict(budget=2048, num_warps=4)),
             ("b1024 w2", dict(budget=1024, num_warps=2)),
             ("b4096 w8", dict(budget=4096, num_warps=8)),
             ("b4096 w4", dict(budget=4096, num_warps=4))],

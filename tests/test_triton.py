@@ -547,13 +547,13 @@ def test_eager_path_launches_kernels_directly(monkeypatch):
 
     mod = importlib.import_module("eswn_ops.triton.segment_max")
     seen = []
-    orig = mod.wrap_triton
+    orig = mod.launcher
 
     def recording(kernel):
         seen.append(is_wrap_triton_enabled())
         return orig(kernel)
 
-    monkeypatch.setattr(mod, "wrap_triton", recording)
+    monkeypatch.setattr(mod, "launcher", recording)
     x = torch.randn(5, 4, device=DEV, requires_grad=True)
     out, _ = T.segment_max(x, make_ptr([2, 0, 3]), None)
     out.sum().backward()

@@ -82,8 +82,22 @@ def eager_function(op, setup_context: Callable, backward: Callable):
         setup_context(ctx, args, out)
         return out
 
-    return type(
+    cls = type(
         f"_Eager{body.__name__}",
         (torch.autograd.Function,),
         {"forward": staticmethod(forward), "backward": staticmethod(backward)},
     )
+
+    def call(*args):
+        """``cls.apply(*args)`` where autograd has something to record, else the body alone
+        (the same values without the Function's host cost: a few us of the ~45 us a call
+        takes at E = 262,144, benchmarks/host_profile.py)."""
+        if torch.is_grad_enabled() and any(
+                isinstance(a, torch.Tensor) and a.requires_grad for a in args):
+            return cls.apply(*args)
+        if len(args) < len(defaults):
+            args = args + defaults[len(args):]
+        return body(*args)
+
+    cls.call = staticmethod(call)
+    return cls

@@ -29,15 +29,17 @@ import torch
 import triton
 import triton.language as tl
 from torch import Tensor
-from torch.library import wrap_triton
 
+from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_combine, block_c, cdiv,
                                     check_float, check_segments, fits_int32, group_rows, pow2,
                                     seg_group, seg_tile, segment_index_args, store_argmax)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
-# benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2").
+# benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2"). "dot" is the
+# products' input_precision: "ieee" (fp32 FMA, the default) or "tf32x3" (three TF32 passes on
+# the tensor cores, fp32-level error; a sweep variant).
 CONFIG = {
     "src": dict(budget=1024, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2,
                 max_c=64, block_k=32),
@@ -50,7 +52,8 @@ CONFIG = {
 def _lsm_fwd(x_ptr, w_ptr, b_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E,
              CIN: tl.constexpr, CMID: tl.constexpr, HAS_PERM: tl.constexpr,
              IS_F64: tl.constexpr, IDX64: tl.constexpr, SEGS: tl.constexpr,
-             BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr):
+             BLOCK_R: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
+             DOT: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     M: tl.constexpr = SEGS * BLOCK_R
     segs, sm, start, n = seg_group(ptr_ptr, S, E, SEGS, IDX64)
@@ -83,7 +86,7 @@ def _lsm_fwd(x_ptr, w_ptr, b_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E,
                              mask=pm2[:, None] & km[None, :], other=0.0).to(ACC)
                 wt = tl.load(w_ptr + cols[None, :] * CIN + kk[:, None],
                              mask=km[:, None] & cm[None, :], other=0.0).to(ACC)
-                y = tl.dot(xt, wt, acc=y, input_precision="ieee")
+                y = tl.dot(xt, wt, acc=y, input_precision=DOT)
         y3 = tl.reshape(y, [SEGS, BLOCK_R, BLOCK_C])
         m3 = pm[:, :, None] & cm[None, None, :]
         v = tl.where(m3, y3, float("-inf"))
@@ -197,10 +200,10 @@ def _lsm_op(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
         SEGS = cdiv(16, BR)
     BK = max(16, min(pow2(CIN), cfg.get("block_k", 32)))
     idx64 = not (fits_int32(E, CIN) and fits_int32(S + 1, CMID))
-    wrap_triton(_lsm_fwd)[(cdiv(S, SEGS), cdiv(CMID, BC))](
+    launcher(_lsm_fwd)[(cdiv(S, SEGS), cdiv(CMID, BC))](
         x, weight, bias, ptr, perm_arg, out, arg, S, E, CIN=CIN, CMID=CMID,
         HAS_PERM=has_perm, IS_F64=f64, IDX64=idx64, SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC,
-        BLOCK_K=BK, num_warps=nw)
+        BLOCK_K=BK, DOT=cfg.get("dot", "ieee"), num_warps=nw)
     return out, arg
 
 
@@ -228,7 +231,7 @@ def _lsm_backward_op(grad_out: Tensor, arg: Tensor, x: Tensor,
     # grad_x
     BCF = block_c(CMID, cap=1 << 30)  # whole Cmid in one block (representative trick)
     BK = block_c(CIN, cap=max(1, min(64, 4096 // BCF)))
-    wrap_triton(_lsm_bwd_x)[(S, cdiv(CIN, BK))](
+    launcher(_lsm_bwd_x)[(S, cdiv(CIN, BK))](
         g, a, w, grad_x, E, CIN, CMID, IS_F64=f64, BLOCK_C=BCF, BLOCK_K=BK)
     # grad_weight / grad_bias: two-stage fixed-order reduction over segments
     nch = torch.sym_max(1, torch.sym_min(cdiv(S, 16), 256))
@@ -238,13 +241,13 @@ def _lsm_backward_op(grad_out: Tensor, arg: Tensor, x: Tensor,
     pb = torch.empty((nch, CMID), dtype=acc, device=x.device)
     BC = block_c(CMID, cap=32)
     BK2 = block_c(CIN, cap=64)
-    wrap_triton(_lsm_bwd_w_partial)[(nch, cdiv(CMID, BC), cdiv(CIN, BK2))](
+    launcher(_lsm_bwd_w_partial)[(nch, cdiv(CMID, BC), cdiv(CIN, BK2))](
         g, a, x, pw, pb, S, E, CIN, CMID, chunk, IS_F64=f64, BLOCK_C=BC, BLOCK_K=BK2)
     grad_w = torch.empty((CMID, CIN), dtype=weight.dtype, device=x.device)
     grad_b = torch.empty((CMID,), dtype=weight.dtype, device=x.device)
     BLK = 256
-    wrap_triton(_sum_chunks)[(cdiv(CMID * CIN, BLK),)](pw, grad_w, nch, CMID * CIN, BLOCK=BLK)
-    wrap_triton(_sum_chunks)[(cdiv(CMID, BLK),)](pb, grad_b, nch, CMID, BLOCK=BLK)
+    launcher(_sum_chunks)[(cdiv(CMID * CIN, BLK),)](pw, grad_w, nch, CMID * CIN, BLOCK=BLK)
+    launcher(_sum_chunks)[(cdiv(CMID, BLK),)](pb, grad_b, nch, CMID, BLOCK=BLK)
     return grad_x, grad_w, grad_b
 
 
@@ -274,7 +277,7 @@ def linear_segment_max(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
                        perm: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """segment_max(x @ weight.T + bias, ptr, perm) without materialising the product."""
     if eager_ok(x, weight, bias, ptr, perm):
-        return _LinearSegmentMaxEager.apply(x, weight, bias, ptr, perm)
+        return _LinearSegmentMaxEager.call(x, weight, bias, ptr, perm)
     return torch.ops.eswn_ops.triton_linear_segment_max(x, weight, bias, ptr, perm)
 
 

@@ -146,7 +146,9 @@ import triton
 import triton.language as tl
 from torch import Tensor
 from torch._subclasses.functional_tensor import FunctionalTensorMode
-from torch.library import triton_op, wrap_triton
+from torch.library import triton_op
+
+from eswn_ops.triton._launch import launcher
 
 from eswn_ops.triton._utils import (FLOAT_DTYPES, acc_dtype, any_zero, known_zero, block_c, cdiv,
                                     check_index, interpreting, seg_bounds)
@@ -655,7 +657,7 @@ def _row_terms_of(x: Tensor, sub: float, k: float, c: float):
     bad = torch.empty(N, dtype=torch.int32, device=x.device)
     BR = CONFIG["norm_block_r"]
     BD = block_c(D, cap=128)
-    wrap_triton(_row_terms)[(cdiv(N, BR),)](x, t, m, bad, N, D, sub, k, c,
+    launcher(_row_terms)[(cdiv(N, BR),)](x, t, m, bad, N, D, sub, k, c,
                                              BLOCK_R=BR, BLOCK_D=BD)
     return t, m, bad
 
@@ -693,7 +695,7 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
                   CHECK=check, num_warps=cfg["num_warps"],
                   num_stages=cfg["num_stages"])
         grid = (G * S,)
-        wrap_triton(_screen_pass)[grid](
+        launcher(_screen_pass)[grid](
             xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, tmask, tmask, tmask, D, S, 0,
             FILL=False, **kw)
         incl = torch.cumsum(counts, 0, dtype=torch.int64)
@@ -701,13 +703,13 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
     total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
     if total > 0:
         fcnt = torch.zeros_like(counts) if check else counts
-        wrap_triton(_screen_pass)[grid](
+        launcher(_screen_pass)[grid](
             xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, incl, dst, fcnt, D, S, total,
             FILL=True, **kw)
         if check and not torch.equal(fcnt, counts):  # a second host read, debugging only
             raise RuntimeError("radius_edges: the fill pass found other hits than the count "
                                "pass (the screen's error bound does not hold?)")
-        wrap_triton(_row_dist)[(NA,)](
+        launcher(_row_dist)[(NA,)](
             xa, xb, counts, incl, dst, src, dist, NB, D, S, total,
             BLOCK_E=cfg["dist_block_e"], BLOCK_D=block_c(D, cap=cfg["dist_block_d"]))
     return src, dst, dist
@@ -757,7 +759,7 @@ def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges):
         else:
             thr, need = r2, counts  # unused dummies
         grid = (triton.cdiv(NA, BN),)
-        wrap_triton(_radius_count)[grid](
+        launcher(_radius_count)[grid](
             xa, xb, lo, hi, r2, counts, thr, need, NA, D, max(k, 0),
             HAS_K=k > 0, IS_F64=f64, BLOCK_N=BN, BLOCK_M=BM)
         row_ptr = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
@@ -766,7 +768,7 @@ def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges):
         flags.append(torch.zeros((), dtype=torch.int64, device=dev))
     total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
     if total > 0:
-        wrap_triton(_radius_fill)[grid](
+        launcher(_radius_fill)[grid](
             xa, xb, lo, hi, r2, row_ptr, thr, need, src, dst, dist, NA, D, total,
             HAS_K=k > 0, IS_F64=f64, BLOCK_N=BN, BLOCK_M=BM)
     return src, dst, dist
@@ -825,13 +827,13 @@ def _radius_backward_op(grad_dist: Tensor, xa: Tensor, xb: Tensor, src: Tensor, 
     BE = max(1, min(64, 2048 // BD))
     if not known_zero(NA):
         row_ptr = torch.searchsorted(src, torch.arange(NA + 1, device=dev, dtype=src.dtype))
-        wrap_triton(_dist_grad)[(NA, triton.cdiv(D, BD))](
+        launcher(_dist_grad)[(NA, triton.cdiv(D, BD))](
             g, xa_c, xb_c, dst, dist, row_ptr, row_ptr, grad_xa, NB, E, D,
             HAS_ORDER=False, IS_F64=f64, BLOCK_E=BE, BLOCK_D=BD)
     if not known_zero(NB):
         sdst, order = torch.sort(dst, stable=True)
         col_ptr = torch.searchsorted(sdst, torch.arange(NB + 1, device=dev, dtype=sdst.dtype))
-        wrap_triton(_dist_grad)[(NB, triton.cdiv(D, BD))](
+        launcher(_dist_grad)[(NB, triton.cdiv(D, BD))](
             g, xb_c, xa_c, src, dist, col_ptr, order, grad_xb, NA, E, D,
             HAS_ORDER=True, IS_F64=f64, BLOCK_E=BE, BLOCK_D=BD)
     return grad_xa, grad_xb

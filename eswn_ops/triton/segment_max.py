@@ -25,8 +25,8 @@ import torch
 import triton
 import triton.language as tl
 from torch import Tensor
-from torch.library import wrap_triton
 
+from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, argmax_combine, block_c, block_rows, cdiv,
                                     check_float, check_segments, fits_int32, group_tile,
@@ -94,7 +94,7 @@ def _segment_max_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tu
     arg = torch.empty((S, C), dtype=torch.int64, device=x.device)
     SEGS, BR, BC, nw = seg_tile(CONFIG["perm" if has_perm else "src"], C, E, S, has_perm)
     idx64 = not (fits_int32(E, C) and fits_int32(S + 1, C))
-    wrap_triton(_segment_max_fwd)[(cdiv(S, SEGS), cdiv(C, BC))](
+    launcher(_segment_max_fwd)[(cdiv(S, SEGS), cdiv(C, BC))](
         x, ptr, perm_arg, out, arg, S, E, C=C, HAS_PERM=has_perm, IDX64=idx64,
         SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC, num_warps=nw)
     return out, arg
@@ -116,7 +116,7 @@ def _segment_max_backward_op(grad_out: Tensor, arg: Tensor, num_rows: int) -> Te
     a = arg.contiguous()
     BC = block_c(C)
     BS = block_rows(BC, budget=4096, cap=128)
-    wrap_triton(_segment_max_bwd)[(cdiv(S, BS), cdiv(C, BC))](
+    launcher(_segment_max_bwd)[(cdiv(S, BS), cdiv(C, BC))](
         g, a, grad_x, S, C, num_rows, BLOCK_S=BS, BLOCK_C=BC)
     return grad_x
 
@@ -146,7 +146,7 @@ _SegmentMaxEager = eager_function(_segment_max_op, _setup, _backward)
 def segment_max(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """(out (S,C), arg (S,C) int64): per-segment max, first in segment order on ties."""
     if eager_ok(x, ptr, perm):
-        return _SegmentMaxEager.apply(x, ptr, perm)
+        return _SegmentMaxEager.call(x, ptr, perm)
     return torch.ops.eswn_ops.triton_segment_max(x, ptr, perm)
 
 

@@ -18,8 +18,8 @@ import torch
 import triton
 import triton.language as tl
 from torch import Tensor
-from torch.library import wrap_triton
 
+from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
                                     group_tile, row_group_start, seg_tile, segment_index_args)
@@ -77,7 +77,7 @@ def _mean_gather_op(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Te
     x = x.contiguous()
     ptr, perm_arg, has_perm = segment_index_args(ptr, perm)
     SEGS, BR, BC, nw = seg_tile(CONFIG["perm" if has_perm else "src"], C, E, S, has_perm)
-    wrap_triton(_mean_gather_kernel)[(cdiv(S, SEGS), cdiv(C, BC))](
+    launcher(_mean_gather_kernel)[(cdiv(S, SEGS), cdiv(C, BC))](
         x, ptr, perm_arg, out, S, E, C=C, HAS_PERM=has_perm,
         IS_F64=x.dtype == torch.float64, IDX64=not fits_int32(E, C),
         SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC, num_warps=nw)
@@ -108,5 +108,5 @@ _MeanGatherEager = eager_function(_mean_gather_op, _setup, _backward)
 def segment_mean_gather(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tensor:
     """out[perm[p]] = mean of x over the segment holding position p; other rows 0."""
     if eager_ok(x, ptr, perm):
-        return _MeanGatherEager.apply(x, ptr, perm)
+        return _MeanGatherEager.call(x, ptr, perm)
     return torch.ops.eswn_ops.triton_segment_mean_gather(x, ptr, perm)

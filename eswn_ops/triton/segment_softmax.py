@@ -24,8 +24,8 @@ import torch
 import triton
 import triton.language as tl
 from torch import Tensor
-from torch.library import wrap_triton
 
+from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
                                     group_tile, max_nan_combine, row_group_start, seg_tile,
@@ -144,7 +144,7 @@ def _launch(kernel, key, tensors, ptr, perm, out, E, C, log, dtype):
     S = ptr.shape[0] - 1
     ptr, perm_arg, has_perm = segment_index_args(ptr, perm)
     SEGS, BR, BC, nw = seg_tile(CONFIG[key + ("perm" if has_perm else "src")], C, E, S, has_perm)
-    wrap_triton(kernel)[(cdiv(S, SEGS), cdiv(C, BC))](
+    launcher(kernel)[(cdiv(S, SEGS), cdiv(C, BC))](
         *tensors, ptr, perm_arg, out, S, E, C=C, HAS_PERM=has_perm, LOG=log,
         IS_F64=dtype == torch.float64, IDX64=not fits_int32(E, C), SEGS=SEGS, BLOCK_R=BR,
         BLOCK_C=BC, num_warps=nw)
@@ -208,7 +208,7 @@ def segment_softmax(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None, log: 
     if x.dim() == 1:
         return segment_softmax(x[:, None], ptr, perm, log)[:, 0]
     if eager_ok(x, ptr, perm):
-        return _SoftmaxEager.apply(x, ptr, perm, log)
+        return _SoftmaxEager.call(x, ptr, perm, log)
     return torch.ops.eswn_ops.triton_segment_softmax(x, ptr, perm, log)
 
 
