@@ -31,6 +31,16 @@ try:  # wrap_triton launches through a higher-order op unless this is off (trito
     from torch._library.triton import set_wrap_triton_enabled
 except ImportError:  # pragma: no cover - older torch: no fast path
     set_wrap_triton_enabled = None
+# the thread-local flag behind set_wrap_triton_enabled (torch 2.11-2.14), set directly in body()
+try:
+    import torch._library.triton as _wrap_mod
+
+    _WRAP_STATE = _wrap_mod.wrap_triton_enabled
+    _WRAP_DEFAULT = _wrap_mod.wrap_triton_enabled_default
+    if not isinstance(_WRAP_DEFAULT, bool):
+        _WRAP_STATE = None
+except (ImportError, AttributeError):  # pragma: no cover - another torch layout
+    _WRAP_STATE = None
 
 
 def triton_op_with_body(name: str) -> Callable:
@@ -42,8 +52,17 @@ def triton_op_with_body(name: str) -> Callable:
 
         @functools.wraps(fn)
         def body(*args):
-            with set_wrap_triton_enabled(False):
+            if _WRAP_STATE is None:
+                with set_wrap_triton_enabled(False):
+                    return fn(*args)
+            # what set_wrap_triton_enabled(False) does, without its generator-based context
+            # manager (~1.5 us of a call that takes ~15 us of Python)
+            prev = _WRAP_STATE.__dict__.get("value", _WRAP_DEFAULT)
+            _WRAP_STATE.value = False
+            try:
                 return fn(*args)
+            finally:
+                _WRAP_STATE.value = prev
 
         op.body = body
         return op
