@@ -74,7 +74,8 @@ run_pytest() {
   # every result as it lands, so a run cut by its time limit still says what failed
   GPU_TESTS="tests/test_ops.py tests/test_validation.py tests/test_triton.py tests/test_weave_fused.py
     tests/test_determinism.py tests/test_fuzz.py tests/test_inputs_unmodified.py tests/test_compile.py
-    tests/test_nn.py tests/test_edge_set.py tests/test_graphs.py tests/test_triton_radius_screen.py"
+    tests/test_nn.py tests/test_edge_set.py tests/test_graphs.py tests/test_triton_radius_screen.py
+    tests/test_triton_launch.py"
   if [ -n "${PYTEST_ARGS:-}" ]; then read -r -a args <<< "$PYTEST_ARGS"
   else args=(-n ${PYTEST_WORKERS:-12} -k "cuda or test_triton or test_weave_fused"
              ${PYTEST_FILES:-$GPU_TESTS}); fi
@@ -169,6 +170,9 @@ if has bench && part ops; then
       ESWN_SEG_VARIANT=$v timeout 240 python benchmarks/ops_gpu.py --out "$J/seg_$v" 2>&1 | grep -v '^{' | tee -a "$LOG"
     done
   fi
+  # host time per call at the training size, both backends, and where the Triton path spends it
+  say "bench: host time per op call (benchmarks/host_profile.py)"
+  timeout 90 python benchmarks/host_profile.py --rows 16 2>&1 | grep -v -i warn | tee -a "$LOG"
 fi
 if has bench && part train; then
   say "bench: training step"
