@@ -146,32 +146,3 @@ def test_launcher_choice(monkeypatch):
     monkeypatch.setattr(L, "wrap_triton", lambda k: calls.append(k) or "wrapped")
     with set_wrap_triton_enabled(True):
         assert L.launcher(fn) == "wrapped" and calls == [fn]
-
-
-def test_a_runtime_argument_by_keyword_is_never_cached(fast):
-    # its value would become part of the key: every call takes the plain path
-    fn, fk = fast
-    x = torch.zeros(64)
-    for n in (37, 53, 37):
-        fk[(1,)](x, n=n, flag=True, C=16, B=4)
-    assert len(fn.plain) == 3 and not fk.cache
-
-
-def test_positional_constexprs_take_the_generic_key(fast):
-    fn, fk = fast
-    x = torch.zeros(64)
-    fk[(2, 3)](x, 37, True, 16, B=4)
-    fk[(2, 3)](x, 53, True, 16, B=4)  # same key: cached
-    assert len(fn.plain) == 1
-    (launch,) = fn.plain[0][3].launches
-    assert launch[:3] == (2, 3, 1) and launch[9] is x and launch[10:] == (53, True, 16, 4)
-    fk[(2, 3)](x, 53, True, 32, B=4)  # another constexpr value
-    assert len(fn.plain) == 2
-
-
-def test_constexpr_true_and_one_are_different_keys(fast):
-    fn, fk = fast
-    x = torch.zeros(64)
-    fk[(1,)](x, 37, True, C=16, B=True)
-    fk[(1,)](x, 37, True, C=16, B=1)
-    assert len(fn.plain) == 2

@@ -67,8 +67,7 @@ def launcher(fn):
 
 
 def arg_key(a, constexpr: bool):
-    """The part of the launch key for one argument of the generic path (module doc), or
-    _UNCACHEABLE."""
+    """The part of the launch key for one argument (module doc), or _UNCACHEABLE."""
     if constexpr:
         try:
             hash(a)
@@ -89,110 +88,21 @@ def arg_key(a, constexpr: bool):
     return _UNCACHEABLE
 
 
-def int_class(a: int) -> int:
-    """What Triton specializes an integer argument on, as one small int: == 1; else int32 /
-    int64 / uint64 range, each divisible by 16 or not."""
-    if a == 1:
-        return 1
-    if -_I32 <= a < _I32:
-        return 2 if a & 15 else 3
-    if -_I64 <= a < _I64:
-        return 4 if a & 15 else 5
-    return 6 if a & 15 else 7
-
-
-_KNOBS = None
-
-
-def _knobs():
-    global _KNOBS
-    if _KNOBS is None:
-        from triton import knobs
-
-        _KNOBS = knobs
-    return _KNOBS
-
-
 class FastKernel:
-    """``fn[grid](*args, **kwargs)`` with the compiled kernel cached per launch key.
+    """``fn[grid](*args, **kwargs)`` with the compiled kernel cached per launch key."""
 
-    The call sites pass the runtime arguments by position and the constexprs and launch
-    options by keyword; for them the key is built in one pass (the keywords by value and type,
-    the positional arguments as in the module doc) and a hit launches at once. Any other
-    shape of call is keyed argument by argument in the kernel's order (``arg_key``)."""
-
-    __slots__ = ("fn", "names", "constexpr", "first_constexpr", "cache", "__weakref__")
+    __slots__ = ("fn", "names", "constexpr", "cache", "__weakref__")
 
     def __init__(self, fn):
         self.fn = fn
         self.names = tuple(fn.arg_names)
         self.constexpr = tuple(bool(p.is_constexpr) for p in fn.params)
-        self.first_constexpr = next((i for i, c in enumerate(self.constexpr) if c),
-                                    len(self.names))
         self.cache = {}
 
     def __getitem__(self, grid):
         return functools.partial(self.launch, grid)
 
     def launch(self, grid, *args, **kwargs):
-        if len(args) > self.first_constexpr or type(grid) is not tuple:
-            return self.generic(grid, args, kwargs)
-        kn = _knobs()
-        parts = [torch.cuda.current_device(), tuple(kwargs.items()),
-                 tuple(map(type, kwargs.values())), kn.runtime.debug,
-                 kn.compilation.instrumentation_mode]
-        for a in args:
-            t = type(a)
-            if t is torch.Tensor:
-                parts.append(a.dtype)
-                parts.append(not a.data_ptr() & 15)
-            elif t is int:
-                parts.append(int_class(a))
-            elif isinstance(a, torch.Tensor):
-                parts.append(a.dtype)
-                parts.append(not a.data_ptr() & 15)
-            elif t is bool:
-                parts.append(("b", a))
-            elif t is float:
-                parts.append(float)
-            elif a is None:
-                parts.append(None)
-            else:  # a kind the key does not know
-                return self.fn[grid](*args, **kwargs)
-        try:
-            key = tuple(parts)
-            hit = self.cache.get(key)
-        except TypeError:  # an unhashable keyword value
-            return self.fn[grid](*args, **kwargs)
-        if hit is None:
-            return self._first(key, grid, args, kwargs)
-        ck, tail = hit
-        g1 = grid[1] if len(grid) > 1 else 1
-        g2 = grid[2] if len(grid) > 2 else 1
-        stream = torch._C._cuda_getCurrentRawStream(parts[0])
-        enter = kn.runtime.launch_enter_hook
-        meta = None if enter is None else ck.launch_metadata(grid, stream, *args, *tail)
-        ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter,
-               kn.runtime.launch_exit_hook, *args, *tail)
-        return ck
-
-    def _first(self, key, grid, args, kwargs):
-        """A miss of the one-pass key: launch through JITFunction.run and keep the compiled
-        kernel with the keyword arguments in the kernel's order, if every remaining parameter
-        is a keyword constexpr (a runtime value passed by keyword must not become part of a
-        key by value: the plain path then serves every call)."""
-        tail = []
-        for name, c in zip(self.names[len(args):], self.constexpr[len(args):]):
-            if name not in kwargs or not c:
-                return self.fn[grid](*args, **kwargs)
-            tail.append(kwargs[name])
-        ck = self.fn[grid](*args, **kwargs)
-        if ck is not None and not hasattr(ck, "result"):  # a finished compile only
-            self.cache[key] = (ck, tuple(tail))
-        return ck
-
-    def generic(self, grid, args, kwargs):
-        """Calls of another shape: the key argument by argument in the kernel's order."""
         names = self.names
         n = len(args)
         if n > len(names) or callable(grid):
@@ -202,30 +112,28 @@ class FastKernel:
             if name not in kwargs:  # a parameter left to its default: the plain path
                 return self.fn[grid](*args, **kwargs)
             full.append(kwargs[name])
-        kn = _knobs()
-        device = torch.cuda.current_device()
         opts = tuple((k, v) for k, v in kwargs.items() if k not in names)
-        parts = ["generic", device, opts, kn.runtime.debug,
-                 kn.compilation.instrumentation_mode]
+        from triton import knobs
+
+        device = torch.cuda.current_device()
+        parts = [device, opts, knobs.runtime.debug, knobs.compilation.instrumentation_mode]
         for a, c in zip(full, self.constexpr):
             k = arg_key(a, c)
             if k is _UNCACHEABLE:
                 return self.fn[grid](*args, **kwargs)
             parts.append(k)
         key = tuple(parts)
-        hit = self.cache.get(key)
-        if hit is None:
+        ck = self.cache.get(key)
+        if ck is None:
             ck = self.fn[grid](*args, **kwargs)
-            if ck is not None and not hasattr(ck, "result"):
-                self.cache[key] = (ck, ())
+            if ck is not None and not hasattr(ck, "result"):  # a finished compile only
+                self.cache[key] = ck
             return ck
-        ck = hit[0]
-        grid = tuple(grid)
         g1 = grid[1] if len(grid) > 1 else 1
         g2 = grid[2] if len(grid) > 2 else 1
         stream = torch._C._cuda_getCurrentRawStream(device)
-        enter = kn.runtime.launch_enter_hook
+        enter = knobs.runtime.launch_enter_hook
         meta = None if enter is None else ck.launch_metadata(grid, stream, *full)
         ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter,
-               kn.runtime.launch_exit_hook, *full)
+               knobs.runtime.launch_exit_hook, *full)
         return ck
