@@ -27,6 +27,22 @@ def cuda_time(fn, warmup=3, repeats=20):
     return statistics.median(ts)
 
 
+def host_us(fn, n=300, warmup=20, sync=None):
+    """Host microseconds per call of fn over n calls in a loop (after warm-up calls), with one
+    synchronisation before the loop and one after it: where the GPU keeps up, the host time of
+    a call."""
+    sync = torch.cuda.synchronize if sync is None else sync
+    for _ in range(warmup):
+        fn()
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    t1 = time.perf_counter()
+    sync()
+    return (t1 - t0) / n * 1e6
+
+
 def copy_bandwidth(nbytes=2 << 30):
     """Measured device-to-device copy rate in GB/s, counting bytes read plus bytes written."""
     x = torch.empty(nbytes // 4, dtype=torch.float32, device="cuda").uniform_()

@@ -16,41 +16,14 @@ import io
 import os
 import pstats
 import sys
-import time
 
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
-from benchmarks._timing import cuda_time  # noqa: E402
+from benchmarks._timing import cuda_time, host_us, kernel_times  # noqa: E402
 from benchmarks.ops_gpu import graph  # noqa: E402
-
-
-def host_us(fn, n):
-    for _ in range(20):
-        fn()
-    torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(n):
-        fn()
-    t1 = time.perf_counter()
-    torch.cuda.synchronize()
-    return (t1 - t0) / n * 1e6
-
-
-def kernel_us(fn, n=20):
-    """GPU time of fn's kernels per call (torch.profiler, device time summed)."""
-    from torch.profiler import ProfilerActivity, profile
-
-    fn()
-    torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CUDA]) as p:
-        for _ in range(n):
-            fn()
-        torch.cuda.synchronize()
-    # each kernel's time counted once: the self device time of every entry
-    return sum(e.self_device_time_total for e in p.key_averages()) / n
 
 
 def main(argv=None):
@@ -88,7 +61,7 @@ def main(argv=None):
                 with eswn_ops.backend(be):
                     host = host_us(fn, args.calls)
                     iso = 1e3 * cuda_time(fn)  # one call, GPU idle before it (ops_gpu.py)
-                    gpu = kernel_us(fn)
+                    gpu = sum(kernel_times(fn, runs=20)[0].values())
                 line += f" {be} host {host:6.1f} iso {iso:6.1f} gpu {gpu:6.1f} |"
             print(line, flush=True)
         # the bare launch of the segment_max kernel, as the op body makes it

@@ -24,7 +24,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
 from eswn_ops import reference as R  # noqa: E402
-from benchmarks._timing import copy_bandwidth, cuda_time  # noqa: E402
+from benchmarks._timing import copy_bandwidth, cuda_time, host_us as _host_us  # noqa: E402
 from benchmarks.ops_gpu import graph, traffic  # noqa: E402
 
 import eswn_ops.triton  # noqa: E402,F401
@@ -204,16 +204,8 @@ def main(argv=None):
     x = torch.randn(E, C, device=dev)
     print(f"\nHost cost per call, E = {E} (us; 300 calls, one sync at the end):")
 
-    def host_us(fn, n=300 if gpu else 3):
-        for _ in range(20 if gpu else 1):
-            fn()
-        sync()
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        t1 = time.perf_counter()
-        sync()
-        return (t1 - t0) / n * 1e6
+    def host_us(fn):
+        return _host_us(fn, n=300 if gpu else 3, warmup=20 if gpu else 1, sync=sync)
 
     ops = torch.ops.eswn_ops
     smx = MODS["segment_max"]
