@@ -94,9 +94,11 @@ def eager_function(op, setup_context: Callable, backward: Callable):
     body = op.body
     defaults = tuple(p.default for p in inspect.signature(body).parameters.values())
 
+    def complete(args):
+        return args + defaults[len(args):] if len(args) < len(defaults) else args
+
     def forward(ctx, *args):
-        if len(args) < len(defaults):
-            args = args + defaults[len(args):]
+        args = complete(args)
         out = body(*args)
         setup_context(ctx, args, out)
         return out
@@ -114,9 +116,7 @@ def eager_function(op, setup_context: Callable, backward: Callable):
         if torch.is_grad_enabled() and any(
                 isinstance(a, torch.Tensor) and a.requires_grad for a in args):
             return cls.apply(*args)
-        if len(args) < len(defaults):
-            args = args + defaults[len(args):]
-        return body(*args)
+        return body(*complete(args))
 
     cls.call = staticmethod(call)
     return cls

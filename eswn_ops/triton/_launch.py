@@ -32,6 +32,7 @@ import functools
 import os
 
 import torch
+from triton import knobs
 
 try:
     from torch._library.triton import is_wrap_triton_enabled
@@ -41,6 +42,8 @@ except ImportError:  # pragma: no cover - older torch: always trace-safe wrap_tr
 
 from torch.library import wrap_triton
 
+from eswn_ops.triton._utils import interpreting
+
 _I32 = 2 ** 31
 _I64 = 2 ** 63
 _UNCACHEABLE = object()
@@ -49,7 +52,7 @@ _UNCACHEABLE = object()
 def fast_enabled() -> bool:
     """False with ESWN_TRITON_LAUNCH=jit (every launch through JITFunction.run) and under the
     interpreter."""
-    if os.environ.get("TRITON_INTERPRET", "0") == "1":
+    if interpreting():
         return False
     return os.environ.get("ESWN_TRITON_LAUNCH", "fast") != "jit"
 
@@ -113,8 +116,6 @@ class FastKernel:
                 return self.fn[grid](*args, **kwargs)
             full.append(kwargs[name])
         opts = tuple((k, v) for k, v in kwargs.items() if k not in names)
-        from triton import knobs
-
         device = torch.cuda.current_device()
         parts = [device, opts, knobs.runtime.debug, knobs.compilation.instrumentation_mode]
         for a, c in zip(full, self.constexpr):

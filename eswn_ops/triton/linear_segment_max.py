@@ -30,8 +30,8 @@ import triton
 import triton.language as tl
 from torch import Tensor
 
-from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
+from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_combine, block_c, cdiv,
                                     check_float, check_segments, fits_int32, group_rows, pow2,
                                     seg_group, seg_tile, segment_index_args, store_argmax)

@@ -149,7 +149,6 @@ from torch._subclasses.functional_tensor import FunctionalTensorMode
 from torch.library import triton_op
 
 from eswn_ops.triton._launch import launcher
-
 from eswn_ops.triton._utils import (FLOAT_DTYPES, acc_dtype, any_zero, known_zero, block_c, cdiv,
                                     check_index, interpreting, seg_bounds)
 
@@ -658,7 +657,7 @@ def _row_terms_of(x: Tensor, sub: float, k: float, c: float):
     BR = CONFIG["norm_block_r"]
     BD = block_c(D, cap=128)
     launcher(_row_terms)[(cdiv(N, BR),)](x, t, m, bad, N, D, sub, k, c,
-                                             BLOCK_R=BR, BLOCK_D=BD)
+                                          BLOCK_R=BR, BLOCK_D=BD)
     return t, m, bad
 
 

@@ -26,8 +26,8 @@ import triton
 import triton.language as tl
 from torch import Tensor
 
-from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
+from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._utils import (any_zero, argmax_combine, block_c, block_rows, cdiv,
                                     check_float, check_segments, fits_int32, group_tile,
                                     seg_group, seg_tile, segment_index_args, store_argmax)

@@ -19,8 +19,8 @@ import triton
 import triton.language as tl
 from torch import Tensor
 
-from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
+from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
                                     group_tile, row_group_start, seg_tile, segment_index_args)
 
