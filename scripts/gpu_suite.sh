@@ -173,6 +173,10 @@ if has bench && part ops; then
   # host time per call at the training size, both backends, and where the Triton path spends it
   say "bench: host time per op call (benchmarks/host_profile.py)"
   timeout 90 python benchmarks/host_profile.py --rows 16 2>&1 | grep -v -i warn | tee -a "$LOG"
+  # the same Triton Python with the kernels stood in, on this host's CPU: its ratio to the
+  # development CPU's figures (benchmarks/NOTES.md) calibrates predictions made there
+  say "bench: Triton host path, kernels stood in (benchmarks/host_path_cpu.py)"
+  timeout 60 python benchmarks/host_path_cpu.py --calls 3000 --repeats 5 2>&1 | tee -a "$LOG"
 fi
 if has bench && part train; then
   say "bench: training step"

@@ -71,3 +71,17 @@ def test_fused_kernels_compile_for_sm90():
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
     assert "kernels compiled for sm_90, 0 failures" in r.stdout
+
+
+def test_host_path_cpu_runs_and_hits_the_launch_cache():
+    # benchmarks/host_path_cpu.py runs in the GPU suite's bench step: it must work here, and each
+    # case must compile (stand-in) once and then hit the cache, or its timings would include
+    # the plain path
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    r = subprocess.run([sys.executable, os.path.join("benchmarks", "host_path_cpu.py"),
+                        "--E", "4096", "--calls", "20", "--repeats", "1"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    rows = [ln.split() for ln in r.stdout.splitlines() if ln.startswith("  ") and "op" not in ln]
+    assert len(rows) == 6, r.stdout
+    assert all(float(us) > 0 and misses == "1" for _, us, misses in rows), r.stdout

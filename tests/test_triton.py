@@ -558,3 +558,32 @@ def test_eager_path_launches_kernels_directly(monkeypatch):
     out, _ = T.segment_max(x, make_ptr([2, 0, 3]), None)
     out.sum().backward()
     assert seen and not any(seen), seen
+
+
+@pytest.mark.parametrize("op", ["segment_max", "linear_segment_max", "segment_mean_gather",
+                                "segment_softmax"])
+def test_segment_ops_bad_input_direct(op):
+    # the package functions check what the kernels need themselves (eswn_ops.<op> checks more
+    # before it calls them): the argument is named, nothing is launched
+    x = torch.zeros(5, 3, device=DEV)
+    w, b = torch.zeros(3, 3, device=DEV), torch.zeros(3, device=DEV)
+    fn = getattr(T, op)
+
+    def call(x, ptr, perm=None):
+        if op == "linear_segment_max":
+            return fn(x, w, b, ptr, perm)
+        return fn(x, ptr, perm)
+
+    ptr = make_ptr([2, 3])
+    with pytest.raises(ValueError, match=r"perm has 4 entries.*x.size\(0\) = 5"):
+        call(x, ptr, torch.arange(4, device=DEV))
+    with pytest.raises(TypeError, match="ptr must be int32 or int64"):
+        call(x, ptr.float())
+    with pytest.raises(TypeError, match="perm must be int32 or int64"):
+        call(x, ptr, torch.arange(5, device=DEV).float())
+    with pytest.raises(ValueError, match="ptr must be 1-D"):
+        call(x, ptr[None])
+    with pytest.raises(ValueError, match="ptr must have at least one entry"):
+        call(x, ptr[:0])
+    with pytest.raises(TypeError, match="x must be a floating tensor"):
+        call(x.long(), ptr)

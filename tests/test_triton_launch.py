@@ -131,18 +131,191 @@ def test_launcher_choice(monkeypatch):
     from torch._library.triton import set_wrap_triton_enabled
 
     fn = _FakeJIT()
-    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
-    monkeypatch.setenv("ESWN_TRITON_LAUNCH", "fast")
+    monkeypatch.setattr(L, "_MODE", ["fast"])
     with set_wrap_triton_enabled(False):
         fk = L.launcher(fn)
         assert isinstance(fk, L.FastKernel) and L.launcher(fn) is fk  # one per kernel
-        monkeypatch.setenv("ESWN_TRITON_LAUNCH", "jit")
-        assert L.launcher(fn) is fn
-        monkeypatch.setenv("ESWN_TRITON_LAUNCH", "fast")
-        monkeypatch.setenv("TRITON_INTERPRET", "1")
-        assert L.launcher(fn) is fn
+        L.set_launch_mode("jit")
+        assert L.launcher(fn) is fn and L.get_launch_mode() == "jit"
+        L.set_launch_mode("fast")
+        assert L.launcher(fn) is fk
+        # the interpreter's kernels launch only through fn[grid]
+        monkeypatch.setattr(L, "InterpretedFunction", _FakeJIT)
+        other = _FakeJIT()
+        assert L.launcher(other) is other and L.launcher(other) is other
+        # something that is not a kernel with parameters: passed through
+        bare = type("Bare", (), {})()
+        assert L.launcher(bare) is bare
+    with pytest.raises(ValueError, match="launch mode"):
+        L.set_launch_mode("fastest")
     # while tracing (wrap_triton enabled), the kernel goes to torch's wrapper
     calls = []
     monkeypatch.setattr(L, "wrap_triton", lambda k: calls.append(k) or "wrapped")
     with set_wrap_triton_enabled(True):
         assert L.launcher(fn) == "wrapped" and calls == [fn]
+
+
+def test_a_runtime_argument_by_keyword_is_never_cached(fast):
+    # its value would become part of the key: every call takes the plain path
+    fn, fk = fast
+    x = torch.zeros(64)
+    for n in (37, 53, 37):
+        fk[(1,)](x, n=n, flag=True, C=16, B=4)
+    assert len(fn.plain) == 3 and not fk.cache
+
+
+def test_positional_constexprs_take_the_generic_key(fast):
+    fn, fk = fast
+    x = torch.zeros(64)
+    fk[(2, 3)](x, 37, True, 16, B=4)
+    fk[(2, 3)](x, 53, True, 16, B=4)  # same key: cached
+    assert len(fn.plain) == 1
+    (launch,) = fn.plain[0][3].launches
+    assert launch[:3] == (2, 3, 1) and launch[9] is x and launch[10:] == (53, True, 16, 4)
+    fk[(2, 3)](x, 53, True, 32, B=4)  # another constexpr value
+    assert len(fn.plain) == 2
+
+
+def test_constexpr_true_and_one_are_different_keys(fast):
+    fn, fk = fast
+    x = torch.zeros(64)
+    fk[(1,)](x, 37, True, C=16, B=True)
+    fk[(1,)](x, 37, True, C=16, B=1)
+    assert len(fn.plain) == 2
+
+
+# --------------------------------------------------------------------------------------------
+# Every launch site of the Triton ops takes the cached path. Run by the ops themselves (CPU
+# tensors under the interpreter in CI, CUDA tensors on the card): each launch is also offered to
+# a FastKernel around a stand-in with the kernel's own signature, twice; the second offer must
+# hit its cache. A call site that passes a runtime argument by keyword, leaves a constexpr to its
+# default or passes an argument kind the key does not know would silently take the plain
+# (slower) path on the card, and fails here.
+# --------------------------------------------------------------------------------------------
+import importlib  # noqa: E402
+import inspect  # noqa: E402
+import re  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+_TRITON_DIR = Path(__file__).resolve().parents[1] / "eswn_ops" / "triton"
+
+
+def _signature(fn):
+    """(arg names, constexpr flags) of a JITFunction or of the interpreter's kernel."""
+    if hasattr(fn, "params"):
+        return list(fn.arg_names), [bool(p.is_constexpr) for p in fn.params]
+    ps = list(inspect.signature(fn.fn).parameters.values())
+    return [p.name for p in ps], ["constexpr" in str(p.annotation) for p in ps]
+
+
+class _CountingJIT:
+    def __init__(self, names, constexpr):
+        self.arg_names = names
+        self.params = [_Param(c) for c in constexpr]
+        self.compiles = 0
+
+    def __getitem__(self, grid):
+        def go(*args, **kwargs):
+            self.compiles += 1
+            return _Compiled()
+        return go
+
+
+class _SiteChecker:
+    """launcher(fn) stand-in: offers each launch to a fresh FastKernel twice, then launches fn
+    as the op would have."""
+
+    def __init__(self, fn, seen):
+        self.fn, self.seen = fn, seen
+
+    def __getitem__(self, grid):
+        def go(*args, **kwargs):
+            jit = _CountingJIT(*_signature(self.fn))
+            fk = L.FastKernel(jit)
+            fk[grid](*args, **kwargs)
+            fk[grid](*args, **kwargs)
+            self.seen.setdefault(self.fn.__name__, []).append(jit.compiles == 1 and bool(fk.cache))
+            return self.fn[grid](*args, **kwargs)
+        return go
+
+
+# launch sites whose kernel is a variable: the kernels that variable takes, per module
+_INDIRECT = {("segment_softmax", "kernel"): {"_softmax_fwd", "_softmax_bwd"}}
+
+
+def _launch_sites():
+    """Names of the kernels the op modules launch through launcher(...), read from the source."""
+    sites = {}
+    for path in sorted(_TRITON_DIR.glob("*.py")):
+        if path.name == "_launch.py":
+            continue
+        for name in re.findall(r"\blauncher\((\w+)\)", path.read_text()):
+            names = _INDIRECT.get((path.stem, name), {name})
+            sites.setdefault(path.stem, set()).update(names)
+    return sites
+
+
+@pytest.fixture
+def site_checks(monkeypatch):
+    import os
+
+    interp = os.environ.get("TRITON_INTERPRET", "0") == "1"
+    if not (interp or torch.cuda.is_available()):
+        pytest.skip("needs CUDA or TRITON_INTERPRET=1")
+    import eswn_ops.triton  # noqa: F401
+
+    seen = {}
+    kernels = {}
+    for mod_name, names in _launch_sites().items():
+        mod = importlib.import_module(f"eswn_ops.triton.{mod_name}")
+        for n in names:
+            assert hasattr(mod, n), f"launcher({n}) in {mod_name}: add the kernels to _INDIRECT"
+            kernels[n] = getattr(mod, n)
+        monkeypatch.setattr(mod, "launcher", lambda fn: _SiteChecker(fn, seen))
+    if interp:
+        monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+        monkeypatch.setattr(torch._C, "_cuda_getCurrentRawStream", lambda d: 0, raising=False)
+    dev = torch.device("cpu") if interp else torch.device("cuda")
+    return seen, kernels, dev
+
+
+def test_every_launch_site_takes_the_cached_path(site_checks):
+    import eswn_ops.triton as T
+
+    seen, kernels, dev = site_checks
+    RE = importlib.import_module("eswn_ops.triton.radius_edges")
+    g = torch.Generator().manual_seed(0)
+    sizes = [3, 0, 5, 2]
+    ptr = torch.tensor([0, 3, 3, 8, 10], device=dev)
+    E = sum(sizes)
+    perm = torch.randperm(E, generator=g).to(dev)
+    x = torch.randn(E, 4, generator=g).to(dev).requires_grad_()
+    w = torch.randn(16, 4, generator=g).to(dev).requires_grad_()
+    b = torch.randn(16, generator=g).to(dev).requires_grad_()
+    for p in (None, perm):
+        out, _ = T.segment_max(x, ptr, p)
+        lo, _ = T.linear_segment_max(x, w, b, ptr, p)
+        sm = T.segment_softmax(x, ptr, p)
+        lsm = T.segment_softmax(x, ptr, p, True)
+        mg = T.segment_mean_gather(x, ptr, p)
+        (out.sum() + lo.sum() + (sm * x).sum() + lsm.sum() + mg.sum()).backward()
+    # radius_edges: the screened path and the direct-difference one, forward and backward
+    xa = torch.randn(6, 3, generator=g).to(dev).requires_grad_()
+    xb = torch.randn(7, 3, generator=g).to(dev).requires_grad_()
+    pa = torch.tensor([0, 2, 6], device=dev)
+    pb = torch.tensor([0, 4, 7], device=dev)
+    saved = dict(RE.CONFIG)
+    try:
+        for screen in (True, False):
+            RE.CONFIG.update(screen=screen, block_n=32, block_m=32, block_k=16, num_warps=4,
+                             num_stages=2, chunk_m=64, exact_rows=16, norm_block_r=8,
+                             dist_block_e=16, dist_block_d=16)
+            _, _, dist = T.radius_edges(xa, xb, pa, pb, 3.0)
+            _, _, dk = T.radius_edges(xa, xb, pa, pb, 3.0, max_neighbors=2)
+            (dist.sum() + dk.sum()).backward()
+    finally:
+        RE.CONFIG.clear()
+        RE.CONFIG.update(saved)
+    uncached = {k: v for k, v in seen.items() if not all(v)}
+    assert not uncached, f"launches that would take the plain path on the card: {uncached}"
+    assert set(seen) == set(kernels), f"launch sites not exercised: {set(kernels) - set(seen)}"

@@ -23,6 +23,7 @@ else:
                                                     linear_segment_max_backward)
     from eswn_ops.triton.segment_mean_gather import segment_mean_gather
     from eswn_ops.triton.segment_softmax import segment_softmax, segment_softmax_backward
+    from eswn_ops.triton._launch import get_launch_mode, set_launch_mode
 
     AVAILABLE = True
     __all__ = [
@@ -36,4 +37,6 @@ else:
         "segment_mean_gather",
         "segment_softmax",
         "segment_softmax_backward",
+        "get_launch_mode",
+        "set_launch_mode",
     ]

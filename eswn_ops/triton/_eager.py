@@ -76,7 +76,10 @@ def eager_ok(*args) -> bool:
         return False
     if torch._C._len_torch_dispatch_stack() or torch._C._are_functorch_transforms_active():
         return False
-    return all(type(a) in _PLAIN for a in args if isinstance(a, torch.Tensor))
+    for a in args:  # a loop, not all(<generator>): ~0.5 us less on a ~20 us path
+        if isinstance(a, torch.Tensor) and type(a) not in _PLAIN:
+            return False
+    return True
 
 
 _PLAIN = (torch.Tensor, nn.Parameter)  # subclasses (DTensor, ...) keep the op's dispatch
@@ -113,9 +116,10 @@ def eager_function(op, setup_context: Callable, backward: Callable):
         """``cls.apply(*args)`` where autograd has something to record, else the body alone
         (the same values without the Function's host cost: a few us of the ~45 us a call
         takes at E = 262,144, benchmarks/host_profile.py)."""
-        if torch.is_grad_enabled() and any(
-                isinstance(a, torch.Tensor) and a.requires_grad for a in args):
-            return cls.apply(*args)
+        if torch.is_grad_enabled():
+            for a in args:
+                if isinstance(a, torch.Tensor) and a.requires_grad:
+                    return cls.apply(*args)
         return body(*complete(args))
 
     cls.call = staticmethod(call)

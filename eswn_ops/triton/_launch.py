@@ -11,8 +11,9 @@ the kernel's globals, and only then calls the compiled launcher.
 
 What. ``launcher(fn)`` is what the op bodies launch through instead of ``wrap_triton(fn)``:
 * while torch.compile / make_fx traces (``wrap_triton`` enabled) it is ``wrap_triton(fn)``;
-* under the interpreter (TRITON_INTERPRET=1), or with ``ESWN_TRITON_LAUNCH=jit``, it is ``fn``
-  (the plain JIT launch);
+* for the interpreter's kernels (TRITON_INTERPRET=1), or in "jit" mode (``set_launch_mode``,
+  or ``ESWN_TRITON_LAUNCH=jit`` in the environment at import), it is ``fn`` (the plain JIT
+  launch);
 * otherwise a :class:`FastKernel`: the first call with a given key goes through ``fn[grid]``
   (compiling if needed) and keeps the ``CompiledKernel`` it returns; later calls with the same
   key call that kernel's launcher directly, with the arguments in the kernel's order, on the
@@ -49,28 +50,54 @@ _I64 = 2 ** 63
 _UNCACHEABLE = object()
 
 
+try:
+    from triton.runtime.interpreter import InterpretedFunction
+except ImportError:  # pragma: no cover - a triton without the interpreter
+    InterpretedFunction = ()
+
+_MODE = ["fast"]  # the launch mode of this process (set_launch_mode); a list: set in place
+
+
+def set_launch_mode(mode: str) -> None:
+    """``"fast"`` (the default: cached CompiledKernel launches) or ``"jit"`` (every launch
+    through ``JITFunction.run``). The environment variable ESWN_TRITON_LAUNCH sets it when
+    eswn_ops.triton is imported; it is not read again per launch (~1 us of os.environ per
+    read, on a path that costs ~20-30 us a call)."""
+    if mode not in ("fast", "jit"):
+        raise ValueError(f"launch mode must be 'fast' or 'jit', got {mode!r}")
+    _MODE[0] = mode
+
+
+def get_launch_mode() -> str:
+    return _MODE[0]
+
+
+set_launch_mode(os.environ.get("ESWN_TRITON_LAUNCH", "fast"))
+
+
 def fast_enabled() -> bool:
-    """False with ESWN_TRITON_LAUNCH=jit (every launch through JITFunction.run) and under the
-    interpreter."""
-    if interpreting():
-        return False
-    return os.environ.get("ESWN_TRITON_LAUNCH", "fast") != "jit"
+    """False in "jit" mode (every launch through JITFunction.run) and under the interpreter."""
+    return _MODE[0] == "fast" and not interpreting()
 
 
 def launcher(fn):
     """The launchable form of the Triton kernel ``fn`` for the current context (module doc)."""
     if is_wrap_triton_enabled():
         return wrap_triton(fn)
-    if not fast_enabled() or not hasattr(fn, "params"):
-        return fn
     fk = fn.__dict__.get("_eswn_fast")
     if fk is None:
-        fk = fn._eswn_fast = FastKernel(fn)
+        # decided once per kernel: under the interpreter (TRITON_INTERPRET=1 when triton.jit
+        # ran) the kernels are InterpretedFunctions, which launch only through fn[grid]
+        fast = hasattr(fn, "params") and not isinstance(fn, InterpretedFunction)
+        fk = fn._eswn_fast = FastKernel(fn) if fast else False
+    if fk is False or _MODE[0] != "fast":
+        return fn
     return fk
 
 
 def arg_key(a, constexpr: bool):
-    """The part of the launch key for one argument (module doc), or _UNCACHEABLE."""
+    """The part of the launch key for one argument of the generic path (module doc), or
+    _UNCACHEABLE."""
     if constexpr:
         try:
             hash(a)
@@ -91,21 +118,98 @@ def arg_key(a, constexpr: bool):
     return _UNCACHEABLE
 
 
-class FastKernel:
-    """``fn[grid](*args, **kwargs)`` with the compiled kernel cached per launch key."""
+def int_class(a: int) -> int:
+    """What Triton specializes an integer argument on, as one small int: == 1; else int32 /
+    int64 / uint64 range, each divisible by 16 or not."""
+    if a == 1:
+        return 1
+    if -_I32 <= a < _I32:
+        return 2 if a & 15 else 3
+    if -_I64 <= a < _I64:
+        return 4 if a & 15 else 5
+    return 6 if a & 15 else 7
 
-    __slots__ = ("fn", "names", "constexpr", "cache", "__weakref__")
+
+class FastKernel:
+    """``fn[grid](*args, **kwargs)`` with the compiled kernel cached per launch key.
+
+    The call sites pass the runtime arguments by position and the constexprs and launch
+    options by keyword; for them the key is built in one pass (the keywords by value and type,
+    the positional arguments as in the module doc) and a hit launches at once. Any other
+    shape of call is keyed argument by argument in the kernel's order (``arg_key``)."""
+
+    __slots__ = ("fn", "names", "constexpr", "first_constexpr", "cache", "__weakref__")
 
     def __init__(self, fn):
         self.fn = fn
         self.names = tuple(fn.arg_names)
         self.constexpr = tuple(bool(p.is_constexpr) for p in fn.params)
+        self.first_constexpr = next((i for i, c in enumerate(self.constexpr) if c),
+                                    len(self.names))
         self.cache = {}
 
     def __getitem__(self, grid):
         return functools.partial(self.launch, grid)
 
     def launch(self, grid, *args, **kwargs):
+        if len(args) > self.first_constexpr or type(grid) is not tuple:
+            return self.generic(grid, args, kwargs)
+        kn = knobs
+        parts = [torch.cuda.current_device(), tuple(kwargs.items()),
+                 tuple(map(type, kwargs.values())), kn.runtime.debug,
+                 kn.compilation.instrumentation_mode]
+        for a in args:
+            t = type(a)
+            if t is torch.Tensor:
+                parts.append(a.dtype)
+                parts.append(not a.data_ptr() & 15)
+            elif t is int:
+                parts.append(int_class(a))
+            elif isinstance(a, torch.Tensor):
+                parts.append(a.dtype)
+                parts.append(not a.data_ptr() & 15)
+            elif t is bool:
+                parts.append(("b", a))
+            elif t is float:
+                parts.append(float)
+            elif a is None:
+                parts.append(None)
+            else:  # a kind the key does not know
+                return self.fn[grid](*args, **kwargs)
+        try:
+            key = tuple(parts)
+            hit = self.cache.get(key)
+        except TypeError:  # an unhashable keyword value
+            return self.fn[grid](*args, **kwargs)
+        if hit is None:
+            return self._first(key, grid, args, kwargs)
+        ck, tail = hit
+        g1 = grid[1] if len(grid) > 1 else 1
+        g2 = grid[2] if len(grid) > 2 else 1
+        stream = torch._C._cuda_getCurrentRawStream(parts[0])
+        enter = kn.runtime.launch_enter_hook
+        meta = None if enter is None else ck.launch_metadata(grid, stream, *args, *tail)
+        ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter,
+               kn.runtime.launch_exit_hook, *args, *tail)
+        return ck
+
+    def _first(self, key, grid, args, kwargs):
+        """A miss of the one-pass key: launch through JITFunction.run and keep the compiled
+        kernel with the keyword arguments in the kernel's order, if every remaining parameter
+        is a keyword constexpr (a runtime value passed by keyword must not become part of a
+        key by value: the plain path then serves every call)."""
+        tail = []
+        for name, c in zip(self.names[len(args):], self.constexpr[len(args):]):
+            if name not in kwargs or not c:
+                return self.fn[grid](*args, **kwargs)
+            tail.append(kwargs[name])
+        ck = self.fn[grid](*args, **kwargs)
+        if ck is not None and not hasattr(ck, "result"):  # a finished compile only
+            self.cache[key] = (ck, tuple(tail))
+        return ck
+
+    def generic(self, grid, args, kwargs):
+        """Calls of another shape: the key argument by argument in the kernel's order."""
         names = self.names
         n = len(args)
         if n > len(names) or callable(grid):
@@ -115,26 +219,30 @@ class FastKernel:
             if name not in kwargs:  # a parameter left to its default: the plain path
                 return self.fn[grid](*args, **kwargs)
             full.append(kwargs[name])
-        opts = tuple((k, v) for k, v in kwargs.items() if k not in names)
+        kn = knobs
         device = torch.cuda.current_device()
-        parts = [device, opts, knobs.runtime.debug, knobs.compilation.instrumentation_mode]
+        opts = tuple((k, v) for k, v in kwargs.items() if k not in names)
+        parts = ["generic", device, opts, kn.runtime.debug,
+                 kn.compilation.instrumentation_mode]
         for a, c in zip(full, self.constexpr):
             k = arg_key(a, c)
             if k is _UNCACHEABLE:
                 return self.fn[grid](*args, **kwargs)
             parts.append(k)
         key = tuple(parts)
-        ck = self.cache.get(key)
-        if ck is None:
+        hit = self.cache.get(key)
+        if hit is None:
             ck = self.fn[grid](*args, **kwargs)
-            if ck is not None and not hasattr(ck, "result"):  # a finished compile only
-                self.cache[key] = ck
+            if ck is not None and not hasattr(ck, "result"):
+                self.cache[key] = (ck, ())
             return ck
+        ck = hit[0]
+        grid = tuple(grid)
         g1 = grid[1] if len(grid) > 1 else 1
         g2 = grid[2] if len(grid) > 2 else 1
         stream = torch._C._cuda_getCurrentRawStream(device)
-        enter = knobs.runtime.launch_enter_hook
+        enter = kn.runtime.launch_enter_hook
         meta = None if enter is None else ck.launch_metadata(grid, stream, *full)
         ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter,
-               knobs.runtime.launch_exit_hook, *full)
+               kn.runtime.launch_exit_hook, *full)
         return ck

@@ -114,10 +114,14 @@ def check_segments(x: torch.Tensor, ptr: torch.Tensor, perm) -> None:
         raise ValueError("ptr must have at least one entry (S+1 offsets)")
     if perm is not None:
         check_index("perm", perm, x.device)
-        # torch._check_value: ValueError in eager, a deferred runtime assert (no guard) when
-        # the sizes are unbacked symbols under torch.compile
-        torch._check_value(perm.numel() == x.shape[0],
-                           lambda: f"perm has {perm.numel()} entries, expected x.size(0) = {x.shape[0]}")
+        n, e = perm.numel(), x.shape[0]
+        if type(n) is int and type(e) is int:  # eager: a plain test (~1.5 us less a call)
+            if n != e:
+                raise ValueError(f"perm has {n} entries, expected x.size(0) = {e}")
+            return
+        # torch._check_value: a deferred runtime assert (no guard) when the sizes are unbacked
+        # symbols under torch.compile
+        torch._check_value(n == e, lambda: f"perm has {n} entries, expected x.size(0) = {e}")
 
 
 # ----------------------------------------------------------------------------------------
