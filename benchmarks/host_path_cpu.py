@@ -117,6 +117,62 @@ def cases(E: int, C: int = 16):
     }
 
 
+def layer_cases(E: int, C: int = 16, D: int = 16):
+    """One fused weaving layer (eswn_ops.triton.weave), forward + backward, per mode: the
+    eager training path of ESWN(cuda_graphs=False) on the GPU, ~10 launches a layer."""
+    from eswn_ops.edge_set import EdgeSet
+    from eswn_ops.nn.eswn import WeaveLayer
+    from eswn_ops.triton import weave
+
+    deg = 32
+    na = max(E // deg, 4 * deg)  # one pair, 32 distinct B-nodes per A-node
+    src = torch.arange(na).repeat_interleave(deg)
+    dst = (src + 4 * torch.arange(deg).repeat(na) + 1) % na
+    E = src.numel()
+    ptr = torch.tensor([0, na])
+    es = EdgeSet.from_coo(src, dst, ptr, ptr)
+    idx = (es.src, es.dst, es.row_ptr, es.col_ptr, es.col_perm)
+    out = {}
+    for first, cross in ((True, "mean"), (False, "mean"), (False, "transpose")):
+        layer = WeaveLayer(2 * D + 1 if first else 2 * C, C, C).train()
+        if first:
+            state = [torch.randn(na, D), torch.randn(na, D), torch.rand(E)]
+        else:
+            state = [torch.randn(E, C), torch.randn(E, C)]
+        state = [t.requires_grad_() for t in state]
+        params = layer.tensors()
+        ones = torch.ones(E, C)
+        wrt = state + list(layer.parameters())
+
+        def step(state=state, layer=layer, params=params, first=first, cross=cross, wrt=wrt):
+            gA, gB = weave.weave_layer(state, idx, params, layer.bn_a, layer.bn_b, first,
+                                       cross)
+            # autograd.grad, not backward: nothing accumulates into .grad (adds on the CPU
+            # over the stand-ins' uninitialised outputs, which a GPU step would not pay)
+            torch.autograd.grad((gA, gB), wrt, (ones, ones))
+
+        out[f"weave {'first' if first else 'later'} {cross}"] = step
+    return out
+
+
+@contextlib.contextmanager
+def fused_path_on_cpu():
+    """weave_layer takes its fused path on CPU tensors (it would fall back to the composition
+    of ops there), as scripts/triton_compile_check.py makes it."""
+    from eswn_ops.triton import weave
+
+    def no_fallback(*a, **k):
+        raise AssertionError("weave_layer fell back to the unfused composition")
+
+    saved = (weave.supported, weave._fallback)
+    weave.supported = lambda *a, **k: True
+    weave._fallback = no_fallback
+    try:
+        yield
+    finally:
+        weave.supported, weave._fallback = saved
+
+
 def per_call_us(fn, calls: int, repeats: int) -> float:
     for _ in range(200):
         fn()
@@ -136,21 +192,36 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--ops", nargs="+", default=None)
     p.add_argument("--profile", action="store_true")
+    p.add_argument("--layer-E", type=int, default=4096,
+                   help="edges of the fused-layer cases (small: on the CPU a large torch.empty "
+                        "costs an mmap, which a GPU's caching allocator does not)")
+    p.add_argument("--no-layers", action="store_true", help="skip the fused-layer cases")
     args = p.parse_args(argv)
     # the real JITFunctions (the interpreter would wrap them at import) with stand-in launches
     os.environ.pop("TRITON_INTERPRET", None)
     import eswn_ops  # noqa: F401  (registers the ops)
+    import eswn_ops.triton.weave  # noqa: F401  (its kernels get stand-ins too)
 
     table = cases(args.E)
     names = args.ops or list(table)
     print(f"Triton host path, us per call (kernels stood in), E = {args.E}, C = 16, "
           f"torch {torch.__version__}, {os.cpu_count()} CPUs")
     print(f"  {'op':<20} {'us':>7}  compiles (launches that missed the launch cache)")
-    with torch.no_grad(), stood_in_kernels() as stand_ins:
-        for name in names:
-            before = sum(k.compiles for k in stand_ins)
-            us = per_call_us(table[name], args.calls, args.repeats)
-            print(f"  {name:<20} {us:7.2f}  {sum(k.compiles for k in stand_ins) - before}")
+    with stood_in_kernels() as stand_ins:
+        with torch.no_grad():
+            for name in names:
+                before = sum(k.compiles for k in stand_ins)
+                us = per_call_us(table[name], args.calls, args.repeats)
+                print(f"  {name:<20} {us:7.2f}  {sum(k.compiles for k in stand_ins) - before}")
+        if not args.no_layers and not args.ops:
+            print(f"fused weaving layer, forward + backward, E = {args.layer_E}, C = 16 (us per "
+                  f"layer; misses: launches that compiled)")
+            with fused_path_on_cpu():
+                for name, fn in layer_cases(args.layer_E).items():
+                    before = sum(k.compiles for k in stand_ins)
+                    us = per_call_us(fn, max(args.calls // 10, 1), args.repeats)
+                    print(f"  {name:<24} {us:8.1f}  "
+                          f"{sum(k.compiles for k in stand_ins) - before}")
         if args.profile:
             pr = cProfile.Profile()
             pr.enable()

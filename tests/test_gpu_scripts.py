@@ -82,6 +82,11 @@ def test_host_path_cpu_runs_and_hits_the_launch_cache():
                         "--E", "4096", "--calls", "20", "--repeats", "1"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    rows = [ln.split() for ln in r.stdout.splitlines() if ln.startswith("  ") and "op" not in ln]
-    assert len(rows) == 6, r.stdout
-    assert all(float(us) > 0 and misses == "1" for _, us, misses in rows), r.stdout
+    rows = [ln.split() for ln in r.stdout.splitlines()
+            if ln.startswith("  ") and ln.split()[0] != "op"]
+    ops = [row for row in rows if row[0] != "weave"]
+    layers = [row for row in rows if row[0] == "weave"]
+    assert len(ops) == 6 and len(layers) == 3, r.stdout
+    assert all(float(us) > 0 and misses == "1" for _, us, misses in ops), r.stdout
+    # a layer compiles each of its ~10 launches once, then hits (200 warm-up calls)
+    assert all(float(row[-2]) > 0 and 1 <= int(row[-1]) <= 12 for row in layers), r.stdout

@@ -241,17 +241,23 @@ class _SiteChecker:
 
 # launch sites whose kernel is a variable: the kernels that variable takes, per module
 _INDIRECT = {("segment_softmax", "kernel"): {"_softmax_fwd", "_softmax_bwd"}}
+# how the modules launch: launcher(kernel) in the ops (triton_op bodies), launch(K.kernel) in
+# the fused layer (direct_launcher, kernels in _weave_kernels)
+_SITES = (("launcher", re.compile(r"\blauncher\((\w+)\)"), None),
+          ("launch", re.compile(r"\blaunch\(K\.(\w+)\)"), "_weave_kernels"))
 
 
 def _launch_sites():
-    """Names of the kernels the op modules launch through launcher(...), read from the source."""
+    """{(module, launcher name, kernels' module): kernel names}, read from the source."""
     sites = {}
     for path in sorted(_TRITON_DIR.glob("*.py")):
         if path.name == "_launch.py":
             continue
-        for name in re.findall(r"\blauncher\((\w+)\)", path.read_text()):
-            names = _INDIRECT.get((path.stem, name), {name})
-            sites.setdefault(path.stem, set()).update(names)
+        text = path.read_text()
+        for alias, pattern, owner in _SITES:
+            for name in pattern.findall(text):
+                names = _INDIRECT.get((path.stem, name), {name})
+                sites.setdefault((path.stem, alias, owner or path.stem), set()).update(names)
     return sites
 
 
@@ -266,17 +272,36 @@ def site_checks(monkeypatch):
 
     seen = {}
     kernels = {}
-    for mod_name, names in _launch_sites().items():
+    for (mod_name, alias, owner), names in _launch_sites().items():
         mod = importlib.import_module(f"eswn_ops.triton.{mod_name}")
+        kmod = importlib.import_module(f"eswn_ops.triton.{owner}")
         for n in names:
-            assert hasattr(mod, n), f"launcher({n}) in {mod_name}: add the kernels to _INDIRECT"
-            kernels[n] = getattr(mod, n)
-        monkeypatch.setattr(mod, "launcher", lambda fn: _SiteChecker(fn, seen))
+            assert hasattr(kmod, n), f"{alias}({n}) in {mod_name}: add its kernels to _INDIRECT"
+            kernels[n] = getattr(kmod, n)
+        monkeypatch.setattr(mod, alias, lambda fn: _SiteChecker(fn, seen))
     if interp:
         monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
         monkeypatch.setattr(torch._C, "_cuda_getCurrentRawStream", lambda d: 0, raising=False)
     dev = torch.device("cpu") if interp else torch.device("cuda")
     return seen, kernels, dev
+
+
+def _run_fused_layers(dev, g):
+    """ESWN through the fused layer (first layer and a later one) in both cross modes of the
+    fused path: training forward + backward, then an evaluation forward."""
+    from eswn_ops.nn import ESWN
+
+    fa = torch.randn(2, 8, 6, generator=g).to(dev).requires_grad_()
+    fb = torch.randn(2, 7, 6, generator=g).to(dev).requires_grad_()
+    for cross in ("mean", "transpose"):
+        torch.manual_seed(0)
+        model = ESWN(6, split=2, layers=2, channels=4, radius=None, cross=cross,
+                     fused=True).to(dev)
+        model.train()
+        model(fa, fb).scores.square().mean().backward()
+        model.eval()
+        with torch.no_grad():
+            model(fa, fb)
 
 
 def test_every_launch_site_takes_the_cached_path(site_checks):
@@ -316,6 +341,7 @@ def test_every_launch_site_takes_the_cached_path(site_checks):
     finally:
         RE.CONFIG.clear()
         RE.CONFIG.update(saved)
+    _run_fused_layers(dev, g)
     uncached = {k: v for k, v in seen.items() if not all(v)}
     assert not uncached, f"launches that would take the plain path on the card: {uncached}"
     assert set(seen) == set(kernels), f"launch sites not exercised: {set(kernels) - set(seen)}"

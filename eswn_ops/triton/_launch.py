@@ -25,7 +25,10 @@ value; per pointer its dtype and whether it is 16-byte aligned; per integer whet
 divisible by 16, within int32, within int64; per float and None their kind; the launch options
 (num_warps, ...) by value. Any argument of another kind (a call Triton could specialize in a
 way this key does not see), a parameter left to its default, or a callable grid takes the
-plain ``fn[grid]`` path every time.
+plain ``fn[grid]`` path every time. Unlike ``JITFunction.run``, a cached launch does not check
+the module globals a kernel reads (none of this package's kernels reads a global that changes
+after import: settings such as ESWN_FUSED_DOT are read at import, the CONFIG entries are passed
+as constexpr arguments and so are part of the key).
 """
 from __future__ import annotations
 
@@ -84,10 +87,27 @@ def launcher(fn):
     """The launchable form of the Triton kernel ``fn`` for the current context (module doc)."""
     if is_wrap_triton_enabled():
         return wrap_triton(fn)
+    return _cached(fn)
+
+
+def direct_launcher(fn):
+    """``launcher`` for kernels launched outside a ``triton_op``: the fused weaving layer's
+    autograd Function (eswn_ops/triton/weave.py), which torch.compile runs eagerly between its
+    compiled regions (``weave._run_fused``), and which runs inside CUDA-graph captures
+    (eswn_ops/nn/graphs.py; a cached launch goes to the current stream, the capture's). The
+    cached launch, or ``fn`` itself should torch.compile ever trace the call (no wrap_triton
+    here: outside a triton_op it would route an eager launch through a higher-order op)."""
+    if torch.compiler.is_compiling():
+        return fn
+    return _cached(fn)
+
+
+def _cached(fn):
     fk = fn.__dict__.get("_eswn_fast")
     if fk is None:
         # decided once per kernel: under the interpreter (TRITON_INTERPRET=1 when triton.jit
-        # ran) the kernels are InterpretedFunctions, which launch only through fn[grid]
+        # ran) the kernels are InterpretedFunctions, which launch only through fn[grid]; an
+        # object without a kernel's parameters (a test's recorder) is passed through
         fast = hasattr(fn, "params") and not isinstance(fn, InterpretedFunction)
         fk = fn._eswn_fast = FastKernel(fn) if fast else False
     if fk is False or _MODE[0] != "fast":

@@ -31,6 +31,11 @@ Saved for backward: the layer's inputs (state, idx, params: nothing new per edge
 h (NA+NB, Cmid), arg positions (int32), the node features of the mean (NA+NB, C; first
 layer: the inputs themselves) and the BN mean/invstd. No float atomics anywhere: every
 cross-program reduction goes through per-program partials summed in a fixed order.
+
+Each kernel launches through ``_launch.direct_launcher`` (``launch(K.<name>)[grid](...)``): in
+eager mode the compiled kernel cached per argument layout (the JIT launch's binding of ~40
+arguments costs more host time per launch than the cached one), under torch.compile the kernel
+itself. CUDA-graph replays (eswn_ops/nn/graphs.py) launch nothing from Python.
 """
 from __future__ import annotations
 
@@ -43,6 +48,7 @@ from torch import Tensor
 
 from eswn_ops.triton import _utils  # (importing it also installs the interpreter compat patch)
 from eswn_ops.triton import _weave_kernels as K
+from eswn_ops.triton._launch import direct_launcher as launch
 
 __all__ = ["weave_layer", "supported", "CONFIG", "config_from_json"]
 
@@ -78,13 +84,13 @@ def _sum_rows(part: Tensor, P: int, N: int, dtype) -> Tensor:
     cols = _utils.cdiv(N, BLK)
     out = torch.empty((N,), dtype=dtype, device=part.device)
     if P <= _SUM_CHUNK:
-        K.sum_rows_kernel[(cols, 1)](part, out, P, N, _SUM_CHUNK, BLOCK_P=BP, BLOCK_N=BLK)
+        launch(K.sum_rows_kernel)[(cols, 1)](part, out, P, N, _SUM_CHUNK, BLOCK_P=BP, BLOCK_N=BLK)
         return out
     S = _utils.cdiv(P, _SUM_CHUNK)
     tmp = torch.empty((S, N), dtype=part.dtype, device=part.device)
-    K.sum_rows_kernel[(cols, S)](part, tmp, P, N, _SUM_CHUNK, BLOCK_P=BP, BLOCK_N=BLK)
+    launch(K.sum_rows_kernel)[(cols, S)](part, tmp, P, N, _SUM_CHUNK, BLOCK_P=BP, BLOCK_N=BLK)
     R2 = _utils.cdiv(S, BP) * BP
-    K.sum_rows_kernel[(cols, 1)](tmp, out, S, N, R2, BLOCK_P=BP, BLOCK_N=BLK)
+    launch(K.sum_rows_kernel)[(cols, 1)](tmp, out, S, N, R2, BLOCK_P=BP, BLOCK_N=BLK)
     return out
 
 
@@ -242,7 +248,7 @@ class _WeaveFn(torch.autograd.Function):
                 FB = torch.empty((NB, CO), dtype=dt, device=dev)
             npp = _npp(max(NA, NB), CONFIG["node_programs"])
             QA, QB = -(-NA // npp), -(-NB // npp)
-            K.node_fwd_kernel[(QA + QB,)](
+            launch(K.node_fwd_kernel)[(QA + QB,)](
                 x1a, x1b, row_ptr, col_ptr, col_perm, FA, FB, P1A, P2A, P1B, P2B, w1, w2,
                 E, NA, NB, QA, npp, CO, CIN, CMID, COUT, OFF_O,
                 MODE=mode, IS_F64=f64, BR=BR, BO=BO, BM=BM, BC=BC,
@@ -262,7 +268,7 @@ class _WeaveFn(torch.autograd.Function):
         npp = _npp(max(NA, NB), CONFIG["fwd_programs"], G)
         PA, PB = -(-NA // npp), -(-NB // npp)
         part = torch.empty((PA + PB, 3, BC), dtype=acc, device=dev)
-        K.seg_fwd_kernel[(PA + PB,)](
+        launch(K.seg_fwd_kernel)[(PA + PB,)](
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, P1A, P2A, P1B, P2B,
             HA, ARGA, HB, ARGB, gA, gB, part, w1, b1, w2, b2,
             E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
@@ -279,7 +285,7 @@ class _WeaveFn(torch.autograd.Function):
 
         rma, rva, nba = bufs(bn_a)
         rmb, rvb, nbb = bufs(bn_b)
-        K.bn_stats_kernel[(1,)](
+        launch(K.bn_stats_kernel)[(1,)](
             part, PA, PB, stat, rma, rva, nba, rmb, rvb, nbb, COUT,
             eps_a=float(bn_a.eps), eps_b=float(bn_b.eps),
             mom_a=0.0 if bn_a.momentum is None else float(bn_a.momentum),
@@ -288,7 +294,7 @@ class _WeaveFn(torch.autograd.Function):
             MOMN_B=bn_b.momentum is None, IS_F64=f64, BP=_bn_tile(BC), BC=BC, num_warps=8)
         # 4. normalisation + PReLU, in place
         BLOCK_E = 64
-        K.bn_apply_kernel[(_utils.cdiv(E, BLOCK_E), 2)](
+        launch(K.bn_apply_kernel)[(_utils.cdiv(E, BLOCK_E), 2)](
             gA, gB, stat, bnaw, bnab, bnbw, bnbb, pw, E, COUT,
             IS_F64=f64, BLOCK_E=BLOCK_E, BC=BC)
 
@@ -338,7 +344,7 @@ class _WeaveFn(torch.autograd.Function):
         NDA = torch.empty((NA, 2, BC), dtype=acc, device=dev)
         NDB = torch.empty((NB, 2, BC), dtype=acc, device=dev)
         part1 = torch.empty((PA + PB, 3, BC), dtype=acc, device=dev)
-        K.seg_b1_kernel[(PA + PB,)](
+        launch(K.seg_b1_kernel)[(PA + PB,)](
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, UA, UB, HA, HB,
             dgA, dgB, stat, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, part1, w2, b2,
             E, NA, NB, PA, npp, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
@@ -348,9 +354,9 @@ class _WeaveFn(torch.autograd.Function):
         coef = torch.empty((2, 3, BC), dtype=acc, device=dev)
         gbn = torch.empty((2, 2, COUT), dtype=dt, device=dev)
         gpw = torch.empty((1,), dtype=dt, device=dev)
-        K.bn_bwd_kernel[(1,)](part1, PA, PB, stat, bnaw, bnbw, coef, gbn, gpw, row_ptr, col_ptr,
-                              NA, NB, E, COUT, TRAIN=train, IS_F64=f64, BP=_bn_tile(BC), BC=BC,
-                              num_warps=8)
+        launch(K.bn_bwd_kernel)[(1,)](
+            part1, PA, PB, stat, bnaw, bnbw, coef, gbn, gpw, row_ptr, col_ptr, NA, NB, E, COUT,
+            TRAIN=train, IS_F64=f64, BP=_bn_tile(BC), BC=BC, num_warps=8)
         # 3. main gradient pass
         G = CONFIG["b2_nodes"]
         npp2 = _npp(max(NA, NB), CONFIG["b2_programs"], G)
@@ -368,7 +374,7 @@ class _WeaveFn(torch.autograd.Function):
             dfoa = dfob = torch.zeros(1, dtype=acc, device=dev)
         dua = torch.empty((E, CO), dtype=acc, device=dev)
         dub = torch.empty((E, CO), dtype=acc, device=dev)
-        K.seg_b2_kernel[(PA2 + PB2,)](
+        launch(K.seg_b2_kernel)[(PA2 + PB2,)](
             x1a, x1b, dst, src, row_ptr, col_ptr, col_perm, FA, FB, UA, UB, HA, ARGA, HB, ARGB,
             dgA, dgB, stat, coef, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, dxa, dxb, dua, dub,
             dfoa, dfob, part2, w1, w2, b2, E, NA, NB, PA2, npp2, CE, CO, CIN, CMID, COUT,
@@ -388,7 +394,7 @@ class _WeaveFn(torch.autograd.Function):
         if mode == MODE_TRANSPOSE:
             BLK = 1024
             n = E * CE
-            K.fin_transpose_kernel[(_utils.cdiv(n, BLK),)](dxa, dxb, dua, dub, n, BLOCK=BLK)
+            launch(K.fin_transpose_kernel)[(_utils.cdiv(n, BLK),)](dxa, dxb, dua, dub, n, BLOCK=BLK)
             dstate = (dxa, dxb)
         else:
             npp = _npp(max(NA, NB), CONFIG["node_programs"])
@@ -399,7 +405,7 @@ class _WeaveFn(torch.autograd.Function):
                 ddist = torch.empty((E,), dtype=dt, device=dev)
             else:
                 dfa = dfb = ddist = _dummy(w1)
-            K.fin_node_kernel[(QA + QB,)](
+            launch(K.fin_node_kernel)[(QA + QB,)](
                 row_ptr, col_ptr, col_perm, dua, dub, dxa, dxb, ddist, dfoa, dfob, dfa, dfb,
                 E, NA, NB, QA, npp, CO, MODE=mode, IS_F64=f64, BR=BR, BO=BO,
                 num_warps=CONFIG["node_warps"])
