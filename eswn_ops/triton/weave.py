@@ -235,7 +235,8 @@ class _WeaveFn(torch.autograd.Function):
         BR = CONFIG["block_r"]
         BE, BO, BM, BC = _pow2(CE), _pow2(CO), _pow2(CMID), _pow2(COUT)
         src, dst = src.contiguous(), dst.contiguous()
-        row_ptr, col_ptr, col_perm = row_ptr.contiguous(), col_ptr.contiguous(), col_perm.contiguous()
+        row_ptr, col_ptr = row_ptr.contiguous(), col_ptr.contiguous()
+        col_perm = col_perm.contiguous()
         dmy = _dummy(w1)
         # 1. node kernel
         P1A = torch.empty((NA, CMID), dtype=acc, device=dev)
