@@ -195,6 +195,7 @@ def test_constexpr_true_and_one_are_different_keys(fast):
 import importlib  # noqa: E402
 import inspect  # noqa: E402
 import re  # noqa: E402
+import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 _TRITON_DIR = Path(__file__).resolve().parents[1] / "eswn_ops" / "triton"
@@ -229,6 +230,10 @@ class _SiteChecker:
         self.fn, self.seen = fn, seen
 
     def __getitem__(self, grid):
+        caller = sys._getframe(1)  # the launch site: launcher(fn)[grid] in an op module
+        self.seen.setdefault("sites", set()).add(
+            (Path(caller.f_code.co_filename).name, caller.f_lineno))
+
         def go(*args, **kwargs):
             jit = _CountingJIT(*_signature(self.fn))
             fk = L.FastKernel(jit)
@@ -245,6 +250,13 @@ _INDIRECT = {("segment_softmax", "kernel"): {"_softmax_fwd", "_softmax_bwd"}}
 # the fused layer (direct_launcher, kernels in _weave_kernels)
 _SITES = (("launcher", re.compile(r"\blauncher\((\w+)\)"), None),
           ("launch", re.compile(r"\blaunch\(K\.(\w+)\)"), "_weave_kernels"))
+
+
+def _site_count() -> int:
+    """How many launch calls the op modules hold (one per regex match in the source)."""
+    return sum(len(pattern.findall(path.read_text()))
+               for path in _TRITON_DIR.glob("*.py") if path.name != "_launch.py"
+               for _, pattern, _ in _SITES)
 
 
 def _launch_sites():
@@ -286,14 +298,20 @@ def site_checks(monkeypatch):
     return seen, kernels, dev
 
 
-def _run_fused_layers(dev, g):
+def _run_fused_layers(dev, g, monkeypatch):
     """ESWN through the fused layer (first layer and a later one) in both cross modes of the
-    fused path: training forward + backward, then an evaluation forward."""
+    fused path: training forward + backward, then an evaluation forward; the weight partials
+    summed in one stage ("mean") and in two ("transpose", as at E = 262,144), so that every
+    launch site runs."""
     from eswn_ops.nn import ESWN
+    from eswn_ops.triton import weave
+
+    chunk = weave._SUM_CHUNK
 
     fa = torch.randn(2, 8, 6, generator=g).to(dev).requires_grad_()
     fb = torch.randn(2, 7, 6, generator=g).to(dev).requires_grad_()
     for cross in ("mean", "transpose"):
+        monkeypatch.setattr(weave, "_SUM_CHUNK", chunk if cross == "mean" else 2)
         torch.manual_seed(0)
         model = ESWN(6, split=2, layers=2, channels=4, radius=None, cross=cross,
                      fused=True).to(dev)
@@ -304,7 +322,7 @@ def _run_fused_layers(dev, g):
             model(fa, fb)
 
 
-def test_every_launch_site_takes_the_cached_path(site_checks):
+def test_every_launch_site_takes_the_cached_path(site_checks, monkeypatch):
     import eswn_ops.triton as T
 
     seen, kernels, dev = site_checks
@@ -341,7 +359,9 @@ def test_every_launch_site_takes_the_cached_path(site_checks):
     finally:
         RE.CONFIG.clear()
         RE.CONFIG.update(saved)
-    _run_fused_layers(dev, g)
+    _run_fused_layers(dev, g, monkeypatch)
+    sites = seen.pop("sites")
     uncached = {k: v for k, v in seen.items() if not all(v)}
     assert not uncached, f"launches that would take the plain path on the card: {uncached}"
-    assert set(seen) == set(kernels), f"launch sites not exercised: {set(kernels) - set(seen)}"
+    assert set(seen) == set(kernels), f"kernels not launched: {set(kernels) - set(seen)}"
+    assert len(sites) == _site_count(), f"launch sites run: {sorted(sites)}"
