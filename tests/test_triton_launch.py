@@ -226,13 +226,12 @@ class _SiteChecker:
     """launcher(fn) stand-in: offers each launch to a fresh FastKernel twice, then launches fn
     as the op would have."""
 
-    def __init__(self, fn, seen):
-        self.fn, self.seen = fn, seen
+    def __init__(self, fn, seen, sites):
+        self.fn, self.seen, self.sites = fn, seen, sites
 
     def __getitem__(self, grid):
         caller = sys._getframe(1)  # the launch site: launcher(fn)[grid] in an op module
-        self.seen.setdefault("sites", set()).add(
-            (Path(caller.f_code.co_filename).name, caller.f_lineno))
+        self.sites.add((Path(caller.f_code.co_filename).name, caller.f_lineno))
 
         def go(*args, **kwargs):
             jit = _CountingJIT(*_signature(self.fn))
@@ -252,25 +251,20 @@ _SITES = (("launcher", re.compile(r"\blauncher\((\w+)\)"), None),
           ("launch", re.compile(r"\blaunch\(K\.(\w+)\)"), "_weave_kernels"))
 
 
-def _site_count() -> int:
-    """How many launch calls the op modules hold (one per regex match in the source)."""
-    return sum(len(pattern.findall(path.read_text()))
-               for path in _TRITON_DIR.glob("*.py") if path.name != "_launch.py"
-               for _, pattern, _ in _SITES)
-
-
 def _launch_sites():
-    """{(module, launcher name, kernels' module): kernel names}, read from the source."""
-    sites = {}
+    """({(module, launcher name, kernels' module): kernel names}, number of launch calls),
+    read from the source (one launch call per regex match)."""
+    sites, calls = {}, 0
     for path in sorted(_TRITON_DIR.glob("*.py")):
         if path.name == "_launch.py":
             continue
         text = path.read_text()
         for alias, pattern, owner in _SITES:
             for name in pattern.findall(text):
+                calls += 1
                 names = _INDIRECT.get((path.stem, name), {name})
                 sites.setdefault((path.stem, alias, owner or path.stem), set()).update(names)
-    return sites
+    return sites, calls
 
 
 @pytest.fixture
@@ -282,20 +276,20 @@ def site_checks(monkeypatch):
         pytest.skip("needs CUDA or TRITON_INTERPRET=1")
     import eswn_ops.triton  # noqa: F401
 
-    seen = {}
-    kernels = {}
-    for (mod_name, alias, owner), names in _launch_sites().items():
+    seen, sites, kernels = {}, set(), {}
+    found, calls = _launch_sites()
+    for (mod_name, alias, owner), names in found.items():
         mod = importlib.import_module(f"eswn_ops.triton.{mod_name}")
         kmod = importlib.import_module(f"eswn_ops.triton.{owner}")
         for n in names:
             assert hasattr(kmod, n), f"{alias}({n}) in {mod_name}: add its kernels to _INDIRECT"
             kernels[n] = getattr(kmod, n)
-        monkeypatch.setattr(mod, alias, lambda fn: _SiteChecker(fn, seen))
+        monkeypatch.setattr(mod, alias, lambda fn: _SiteChecker(fn, seen, sites))
     if interp:
         monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
         monkeypatch.setattr(torch._C, "_cuda_getCurrentRawStream", lambda d: 0, raising=False)
     dev = torch.device("cpu") if interp else torch.device("cuda")
-    return seen, kernels, dev
+    return seen, sites, calls, kernels, dev
 
 
 def _run_fused_layers(dev, g, monkeypatch):
@@ -325,7 +319,7 @@ def _run_fused_layers(dev, g, monkeypatch):
 def test_every_launch_site_takes_the_cached_path(site_checks, monkeypatch):
     import eswn_ops.triton as T
 
-    seen, kernels, dev = site_checks
+    seen, sites, calls, kernels, dev = site_checks
     RE = importlib.import_module("eswn_ops.triton.radius_edges")
     g = torch.Generator().manual_seed(0)
     sizes = [3, 0, 5, 2]
@@ -360,8 +354,7 @@ def test_every_launch_site_takes_the_cached_path(site_checks, monkeypatch):
         RE.CONFIG.clear()
         RE.CONFIG.update(saved)
     _run_fused_layers(dev, g, monkeypatch)
-    sites = seen.pop("sites")
     uncached = {k: v for k, v in seen.items() if not all(v)}
     assert not uncached, f"launches that would take the plain path on the card: {uncached}"
     assert set(seen) == set(kernels), f"kernels not launched: {set(kernels) - set(seen)}"
-    assert len(sites) == _site_count(), f"launch sites run: {sorted(sites)}"
+    assert len(sites) == calls, f"launch sites run: {sorted(sites)}"

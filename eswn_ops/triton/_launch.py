@@ -46,7 +46,6 @@ except ImportError:  # pragma: no cover - older torch: always trace-safe wrap_tr
 
 from torch.library import wrap_triton
 
-from eswn_ops.triton._utils import interpreting
 
 _I32 = 2 ** 31
 _I64 = 2 ** 63
@@ -76,11 +75,6 @@ def get_launch_mode() -> str:
 
 
 set_launch_mode(os.environ.get("ESWN_TRITON_LAUNCH", "fast"))
-
-
-def fast_enabled() -> bool:
-    """False in "jit" mode (every launch through JITFunction.run) and under the interpreter."""
-    return _MODE[0] == "fast" and not interpreting()
 
 
 def launcher(fn):
