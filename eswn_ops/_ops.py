@@ -8,7 +8,6 @@ own beyond reshaping, and torch.compile can trace them.
 """
 from __future__ import annotations
 
-import contextlib
 from typing import Optional, Tuple
 
 import torch
@@ -78,7 +77,10 @@ def radius_edges(
     # the one host read that sizes their output, raising ValueError naming xa / xb before
     # anything is allocated. Checking here as well cost ~8 host syncs and five isfinite
     # kernels (~0.12 ms of GPU time at B = 8, N = M = 4096, D = 240) per call on the GPU.
-    with V.trusted_indices() if be == "compiled" else contextlib.nullcontext():
+    if be == "compiled":
+        V.ptr_shape(ptr_a, "ptr_a")
+        V.ptr_shape(ptr_b, "ptr_b")
+    else:
         V.ptr(ptr_a, xa.shape[0], "ptr_a", "xa")
         V.ptr(ptr_b, xb.shape[0], "ptr_b", "xb")
     if ptr_a.numel() != ptr_b.numel():

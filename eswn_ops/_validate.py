@@ -89,10 +89,15 @@ def same_device(ref: Tensor, ref_name: str, t: Optional[Tensor], name: str) -> N
         raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}")
 
 
-def ptr(p: Tensor, rows: int, name: str, rows_name: str) -> None:
+def ptr_shape(p: Tensor, name: str) -> None:
+    """The checks of ``ptr`` that read no tensor data: dtype, 1-D, at least one entry."""
     index(p, name)
     if p.numel() < 1:
         raise ValueError(f"{name} must hold at least one offset (S+1 entries), got none")
+
+
+def ptr(p: Tensor, rows: int, name: str, rows_name: str) -> None:
+    ptr_shape(p, name)
     if not value_checks_enabled():
         return
     p64 = p.long()

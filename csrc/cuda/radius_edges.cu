@@ -2,6 +2,9 @@
 // radius_edges synchronises twice with the host: once to read ptr_a / ptr_b (B+1 values each,
 // needed to shape the grid and validated here), once to read the edge total and the
 // non-finite flags before the outputs are allocated. The backward does not synchronise.
+// The first read waits only for its own copy: the screen's squared norms, which do not depend
+// on the offsets, are enqueued behind it and run while the host plans the screen launch.
+#include <ATen/cuda/CUDAEvent.h>
 #include <torch/library.h>
 
 #include <algorithm>
@@ -44,6 +47,45 @@ void host_offsets2(const at::Tensor& p, const char* pname, const at::Tensor& q, 
   hp.assign(d, d + np);
   hq.assign(d + np, d + h.numel());
 }
+
+// ptr_a / ptr_b on the host without waiting for the work queued after them: one pinned copy
+// enqueued by start(), an event behind it, and finish() waiting for that event only. Offsets on
+// another device than the stream's, or on the CPU, take host_offsets2 in finish().
+class OffsetsCopy {
+ public:
+  OffsetsCopy(const at::Tensor& p, const at::Tensor& q) : p_(p), q_(q) {
+    check_index_tensor(p, "ptr_a");
+    check_index_tensor(q, "ptr_b");
+    async_ = p.is_cuda() && q.device() == p.device() &&
+             p.device().index() == c10::cuda::current_device();
+    if (!async_) return;
+    at::Tensor both = at::cat({p.reshape({-1}).to(at::kLong), q.reshape({-1}).to(at::kLong)});
+    host_ = at::empty({both.numel()},
+                      at::TensorOptions().dtype(at::kLong).pinned_memory(true));
+    // stream-ordered: `both` may be freed after this, its block is reused only by later work
+    host_.copy_(both, /*non_blocking=*/true);
+    done_.record(at::cuda::getCurrentCUDAStream());
+  }
+
+  void finish(std::vector<int64_t>& hp, std::vector<int64_t>& hq) {
+    if (!async_) {
+      host_offsets2(p_, "ptr_a", q_, "ptr_b", hp, hq);
+      return;
+    }
+    done_.synchronize();
+    const int64_t* d = host_.data_ptr<int64_t>();
+    const int64_t np = p_.numel();
+    hp.assign(d, d + np);
+    hq.assign(d + np, d + host_.numel());
+  }
+
+ private:
+  const at::Tensor& p_;
+  const at::Tensor& q_;
+  bool async_ = false;
+  at::Tensor host_;
+  at::cuda::CUDAEvent done_;
+};
 
 void check_offsets(const std::vector<int64_t>& p, const char* name, int64_t rows,
                    const char* xname) {
@@ -316,10 +358,38 @@ ScreenConsts screen_consts(int64_t D, float r2) {
   return c;
 }
 
+// What the screen needs of the features alone: squared norms and the non-finite flags in
+// info = [edge total (filled later), non-finite xa, non-finite xb]. Launched before the offsets
+// are on the host.
+struct ScreenNorms {
+  at::Tensor info, sqa, sqb;
+};
+
+ScreenNorms screen_norms(const at::Tensor& xa, const at::Tensor& xb) {
+  cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  const int64_t NA = xa.size(0), NB = xb.size(0), D = xa.size(1);
+  ScreenNorms N;
+  N.info = at::zeros({3}, xa.options().dtype(at::kLong));
+  N.sqa = at::empty({std::max<int64_t>(NA, 1)}, xa.options());
+  N.sqb = at::empty({std::max<int64_t>(NB, 1)}, xa.options());
+  if (NA > 0) {
+    sqnorm_flag_kernel<<<grid_for(NA, 8), 256, 0, stream>>>(
+        xa.data_ptr<float>(), NA, D, N.sqa.data_ptr<float>(), N.info.data_ptr<int64_t>() + 1);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (NB > 0) {
+    sqnorm_flag_kernel<<<grid_for(NB, 8), 256, 0, stream>>>(
+        xb.data_ptr<float>(), NB, D, N.sqb.data_ptr<float>(), N.info.data_ptr<int64_t>() + 2);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  return N;
+}
+
 void radius_screen_float(const at::Tensor& xa, const at::Tensor& xb,
                          const std::vector<int64_t>& pa, const std::vector<int64_t>& pb, double r,
-                         int64_t k, int64_t max_edges, int64_t mask_budget, at::Tensor& src,
-                         at::Tensor& dst, at::Tensor& dist) {
+                         int64_t k, int64_t max_edges, int64_t mask_budget,
+                         const ScreenNorms& norms, at::Tensor& src, at::Tensor& dst,
+                         at::Tensor& dist) {
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const int64_t B = static_cast<int64_t>(pa.size()) - 1;
   const int64_t NA = xa.size(0);
@@ -358,19 +428,9 @@ void radius_screen_float(const at::Tensor& xa, const at::Tensor& xb,
   const float r2 = static_cast<float>(r * r);
   const ScreenConsts sc = screen_consts(D, r2);
   const bool vec4 = (D % 4 == 0) && aligned16(xa.data_ptr()) && aligned16(xb.data_ptr());
-  at::Tensor info = at::zeros({3}, lopt);  // total, non-finite xa, non-finite xb
-  at::Tensor sqa = at::empty({std::max<int64_t>(NA, 1)}, xa.options());
-  at::Tensor sqb = at::empty({std::max<int64_t>(NB, 1)}, xa.options());
-  if (NA > 0) {
-    sqnorm_flag_kernel<<<grid_for(NA, 8), 256, 0, stream>>>(
-        xa.data_ptr<float>(), NA, D, sqa.data_ptr<float>(), info.data_ptr<int64_t>() + 1);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  }
-  if (NB > 0) {
-    sqnorm_flag_kernel<<<grid_for(NB, 8), 256, 0, stream>>>(
-        xb.data_ptr<float>(), NB, D, sqb.data_ptr<float>(), info.data_ptr<int64_t>() + 2);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  }
+  const at::Tensor& info = norms.info;
+  const at::Tensor& sqa = norms.sqa;
+  const at::Tensor& sqb = norms.sqb;
 
   at::Tensor slot_cp = at::empty({std::max<int64_t>(num_slots, 1)}, xa.options().dtype(at::kInt));
   at::Tensor mask = at::empty({std::max<int64_t>(4 * cov_slots, 4)}, xa.options().dtype(at::kInt));
@@ -441,25 +501,32 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> radius_edges_cuda(
   const RadiusOptions& opts = radius_options();
   TORCH_CHECK_VALUE(opts.error.empty(), opts.error);
   c10::cuda::CUDAGuard guard(xa_in.device());
-  std::vector<int64_t> pa, pb;
-  host_offsets2(ptr_a, "ptr_a", ptr_b, "ptr_b", pa, pb);
-  TORCH_CHECK_VALUE(pa.size() == pb.size(), "ptr_a and ptr_b must have the same length (B+1), ",
-                    "got ", pa.size(), " and ", pb.size());
-  check_offsets(pa, "ptr_a", xa_in.size(0), "xa");
-  check_offsets(pb, "ptr_b", xb_in.size(0), "xb");
+  OffsetsCopy offsets(ptr_a, ptr_b);  // enqueued; read below
 
   const bool is_double = xa_in.scalar_type() == at::kDouble;
   const auto ct = is_double ? at::kDouble : at::kFloat;
   at::Tensor xa = xa_in.to(ct).contiguous();
   at::Tensor xb = xb_in.to(ct).contiguous();
+  // new screen: 32-bit tile offsets
+  const bool screen = !is_double && !opts.use_old && xa.size(1) < (int64_t{1} << 24);
+  ScreenNorms norms;
+  if (screen) norms = screen_norms(xa, xb);  // runs on the GPU while the host plans
+
+  std::vector<int64_t> pa, pb;
+  offsets.finish(pa, pb);
+  TORCH_CHECK_VALUE(pa.size() == pb.size(), "ptr_a and ptr_b must have the same length (B+1), ",
+                    "got ", pa.size(), " and ", pb.size());
+  check_offsets(pa, "ptr_a", xa_in.size(0), "xa");
+  check_offsets(pb, "ptr_b", xb_in.size(0), "xb");
+
   at::Tensor src, dst, dist;
   if (is_double)
     radius_impl<double>(xa, xb, pa, pb, r, max_neighbors, max_edges, src, dst, dist);
-  else if (opts.use_old || xa.size(1) >= (int64_t{1} << 24))  // new: 32-bit tile offsets
+  else if (!screen)
     radius_impl<float>(xa, xb, pa, pb, r, max_neighbors, max_edges, src, dst, dist);
   else
-    radius_screen_float(xa, xb, pa, pb, r, max_neighbors, max_edges, opts.mask_bytes, src, dst,
-                        dist);
+    radius_screen_float(xa, xb, pa, pb, r, max_neighbors, max_edges, opts.mask_bytes, norms, src,
+                        dst, dist);
   if (dist.scalar_type() != xa_in.scalar_type()) dist = dist.to(xa_in.scalar_type());
   return {src, dst, dist};
 }
