@@ -9,6 +9,12 @@ tl.dot with input_precision="ieee" (an FMA outer product, k in order, starting f
 bias), for fp64 as rank-1 updates in k order. The tile is viewed as (SEGS, BLOCK_R, BLOCK_C)
 and reduced along the rows exactly like segment_max (``_utils.argmax_combine``: first in
 segment order on ties, NaN largest).
+For fp32 / fp16 / bf16 with Cin <= BLOCK_K the launch is persistent (``_lsm_fwd_loop``,
+CONFIG ``programs_per_sm``): min(groups, programs_per_sm x SMs) programs each walk the groups
+p, p + NPROG, ... with the weight tile loaded once and the next groups' rows, perm entries and
+ptr entries loaded while the current group is reduced (the one-program-per-group kernel is
+latency bound: benchmarks/NOTES.md). Same tiles, products and reduction order, so the two
+launches give identical results.
 
 Backward (no float atomics, fixed order):
 * grad_x: grid (S, cdiv(Cin, BLOCK_K)). Within segment s the rows hit are arg[s, :]. For each
