@@ -47,22 +47,19 @@ VARIANTS = {
              ("b8192 w8 r64", dict(budget=8192, num_warps=8, row_factor=1.5)),
              ("b4096 w4 r64", dict(budget=4096, num_warps=4, row_factor=1.5))],
 }
-# "grid": one program per group (_lsm_fwd, the shipped kernel up to 2026-12-23); "pN": the
-# persistent loop (_lsm_fwd_loop) with N programs per SM
 LSM_VARIANTS = {
-    "src": [("grid b1024 w2", dict(programs_per_sm=0)),
-            ("grid b2048 w4 tf32x3", dict(programs_per_sm=0, budget=2048, num_warps=4,
-                                          dot="tf32x3")),
-            ("p4 b1024 w2", dict(programs_per_sm=4)),
-            ("p3 b1024 w2", dict(programs_per_sm=3)),
-            ("p3 b2048 w4", dict(programs_per_sm=3, budget=2048, num_warps=4)),
-            ("p2 b2048 w4", dict(programs_per_sm=2, budget=2048, num_warps=4)),
-            ("p4 b2048 w2", dict(programs_per_sm=4, budget=2048, num_warps=2)),
-            ("p1 b4096 w8", dict(programs_per_sm=1, budget=4096, num_warps=8))],
-    "perm": [("grid b1024 w2", dict(programs_per_sm=0)),
-             ("grid b2048 w4", dict(programs_per_sm=0, budget=2048, num_warps=4)),
-             ("p4 b1024 w2", dict(programs_per_sm=4)),
-             ("p3 b2048 w4", dict(programs_per_sm=3, budget=2048, num_warps=4))],
+    # shipped since 2026-12-23: b2048 w4 tf32x3; before it b1024 w2 ieee
+    "src": [("b1024 w2 ieee", dict(budget=1024, num_warps=2, dot="ieee")),
+            ("b2048 w2 tf32x3", dict(budget=2048, num_warps=2)),
+            ("b2048 w4 ieee", dict(dot="ieee")),
+            ("b4096 w4 tf32x3", dict(budget=4096, num_warps=4)),
+            ("b1024 w2 tf32x3", dict(budget=1024, num_warps=2)),
+            ("b4096 w8 tf32x3", dict(budget=4096, num_warps=8)),
+            ("b512 w1 ieee", dict(budget=512, num_warps=1, dot="ieee"))],
+    "perm": [("b2048 w4", dict(budget=2048, num_warps=4)),
+             ("b1024 w2", dict(budget=1024, num_warps=2)),
+             ("b4096 w8 r64", dict(budget=4096, num_warps=8, row_factor=1.5)),
+             ("b2048 w4 r64", dict(budget=2048, num_warps=4, row_factor=1.5))],
 }
 
 

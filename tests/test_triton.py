@@ -5,7 +5,6 @@ interpreter (TRITON_INTERPRET=1 must be set before the process starts, because t
 decides at decoration time). Sizes are kept small for the interpreter.
 """
 import os
-import sys
 import zlib
 
 import pytest
@@ -19,7 +18,6 @@ if not (INTERPRET or torch.cuda.is_available()):
 
 import eswn_ops.triton as T  # noqa: E402
 from eswn_ops import reference as R  # noqa: E402
-from eswn_ops.triton import _utils as U  # noqa: E402
 
 assert T.AVAILABLE
 DEV = torch.device("cpu") if INTERPRET else torch.device("cuda")
@@ -199,42 +197,6 @@ def test_linear_segment_max_many_segments():
     torch.testing.assert_close(gx, gy @ w)
     torch.testing.assert_close(gwt, gy.T @ x)
     torch.testing.assert_close(gb, gy.sum(0))
-
-
-@pytest.mark.parametrize("permdt", [None, torch.int32])
-@pytest.mark.parametrize("cin", [16, 5])
-def test_linear_segment_max_persistent_loop(permdt, cin, monkeypatch):
-    # the persistent forward (_lsm_fwd_loop) with several groups per program, so that the
-    # prefetched rows / perm / ptr of the groups ahead are rotated through the loop, and
-    # segments longer than one row tile (its inner loop) or empty: against the reference,
-    # and bit for bit against one program per group (_lsm_fwd)
-    gen = torch.Generator().manual_seed(23 + cin + (permdt is not None))
-    sizes = segments(gen, 37, max_len=3)
-    sizes[3], sizes[17], sizes[30] = 70, 41, 0
-    E, CMID = sum(sizes), 16
-    x = torch.randn(E, cin, generator=gen).to(DEV)
-    w = torch.randn(CMID, cin, generator=gen).to(DEV)
-    b = torch.randn(CMID, generator=gen).to(DEV)
-    ptr = make_ptr(sizes)
-    perm = make_perm(E, gen, permdt)
-    key = "src" if perm is None else "perm"
-    mod = sys.modules["eswn_ops.triton.linear_segment_max"]
-    monkeypatch.setattr(mod, "sm_count", lambda device: 2)  # 2 programs on any device
-    saved = dict(mod.CONFIG[key])
-    got = {}
-    try:
-        for per_sm in (1, 0):  # 1: the persistent loop, 0: one program per group
-            mod.CONFIG[key] = dict(saved, programs_per_sm=per_sm, budget=256)
-            got[per_sm] = T.linear_segment_max(x, w, b, ptr, perm)
-    finally:
-        mod.CONFIG[key] = saved
-    SEGS, BR, _, _ = U.seg_tile(dict(saved, budget=256), CMID, E, len(sizes), perm is not None,
-                                min_c=16)
-    assert max(sizes) > BR  # the inner loop ran
-    rout, rarg = R.linear_segment_max(x, w, b, ptr, perm)
-    assert torch.equal(got[1][1], rarg)
-    torch.testing.assert_close(got[1][0], rout)
-    assert torch.equal(got[1][0], got[0][0]) and torch.equal(got[1][1], got[0][1])
 
 
 def test_linear_segment_max_empty():

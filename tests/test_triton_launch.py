@@ -336,8 +336,6 @@ def test_every_launch_site_takes_the_cached_path(site_checks, monkeypatch):
         lsm = T.segment_softmax(x, ptr, p, True)
         mg = T.segment_mean_gather(x, ptr, p)
         (out.sum() + lo.sum() + (sm * x).sum() + lsm.sum() + mg.sum()).backward()
-    # linear_segment_max in fp64: one program per group (_lsm_fwd; fp32 takes the loop)
-    T.linear_segment_max(x.double(), w.double(), b.double(), ptr)
     # radius_edges: the screened path and the direct-difference one, forward and backward
     xa = torch.randn(6, 3, generator=g).to(dev).requires_grad_()
     xb = torch.randn(7, 3, generator=g).to(dev).requires_grad_()

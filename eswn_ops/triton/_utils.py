@@ -82,23 +82,6 @@ FLOAT_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 INDEX_DTYPES = (torch.int32, torch.int64)
 
 
-_SM_COUNT: dict = {}
-
-
-def sm_count(device: torch.device) -> int:
-    """Streaming multiprocessors of a CUDA device (cached: the property lookup costs
-    microseconds per call); 4 for other devices (the interpreter's CPU tensors: a few
-    programs, each looping over several work items, as the persistent kernels do on the
-    card)."""
-    if device.type != "cuda":
-        return 4
-    idx = device.index if device.index is not None else torch.cuda.current_device()
-    got = _SM_COUNT.get(idx)
-    if got is None:
-        got = _SM_COUNT[idx] = torch.cuda.get_device_properties(idx).multi_processor_count
-    return got
-
-
 def check_float(name: str, t: torch.Tensor, ndim: int) -> None:
     if t.dtype not in FLOAT_DTYPES:
         raise TypeError(f"{name} must be a floating tensor, got {t.dtype}")
@@ -282,14 +265,7 @@ def seg_group(ptr_ptr, S, P, SEGS: tl.constexpr, IDX64: tl.constexpr):
     """Segments pid*SEGS .. pid*SEGS+SEGS-1 of this program: (start, n) of each, (SEGS,),
     clamped to [0, P] with n >= 0 (bad ptr never reads OOB); segments >= S get n = 0.
     start is int64 when IDX64 else int32; n likewise."""
-    return seg_group_at(ptr_ptr, tl.program_id(0), S, P, SEGS, IDX64)
-
-
-@triton.jit
-def seg_group_at(ptr_ptr, g, S, P, SEGS: tl.constexpr, IDX64: tl.constexpr):
-    """seg_group for group g (segments g*SEGS ..), any g >= 0: a group past the end has every
-    segment masked (n = 0), so a prefetch beyond the last group reads nothing."""
-    segs = g * SEGS + tl.arange(0, SEGS)
+    segs = tl.program_id(0) * SEGS + tl.arange(0, SEGS)
     sm = segs < S
     start = tl.load(ptr_ptr + segs, mask=sm, other=0).to(tl.int64)
     end = tl.load(ptr_ptr + segs + 1, mask=sm, other=0).to(tl.int64)

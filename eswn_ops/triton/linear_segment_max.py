@@ -4,17 +4,13 @@ Forward (v2, issue 5): y = x @ weight.T + bias is never materialised. Grid
 (cdiv(S, SEGS), cdiv(Cmid, BLOCK_C)); a program owns SEGS consecutive segments and loads
 their rows as one (SEGS * BLOCK_R, Cin) tile per step (segment j: positions ptr[j] + r0 + r).
 The (SEGS * BLOCK_R, BLOCK_C) tile of y is built in registers as bias[c] + sum_k x[e,k] *
-weight[c,k], accumulated in fp32 (fp64 for fp64 inputs, no TF32): for fp32/fp16/bf16 through
-tl.dot with input_precision="ieee" (an FMA outer product, k in order, starting from the
-bias), for fp64 as rank-1 updates in k order. The tile is viewed as (SEGS, BLOCK_R, BLOCK_C)
+weight[c,k], accumulated in fp32 (fp64 for fp64 inputs): for fp32/fp16/bf16 through tl.dot
+with CONFIG's input_precision, "ieee" (an FMA outer product, k in order, starting from the
+bias) or "tf32x3" (the src default since 2026-12-23: three TF32 tensor-core products per
+term, hi*hi + hi*lo + lo*hi, error ~2^-18 of each product, i.e. fp32 level; never plain
+TF32), for fp64 as rank-1 updates in k order. The tile is viewed as (SEGS, BLOCK_R, BLOCK_C)
 and reduced along the rows exactly like segment_max (``_utils.argmax_combine``: first in
 segment order on ties, NaN largest).
-For fp32 / fp16 / bf16 with Cin <= BLOCK_K the launch is persistent (``_lsm_fwd_loop``,
-CONFIG ``programs_per_sm``): min(groups, programs_per_sm x SMs) programs each walk the groups
-p, p + NPROG, ... with the weight tile loaded once and the next groups' rows, perm entries and
-ptr entries loaded while the current group is reduced (the one-program-per-group kernel is
-latency bound: benchmarks/NOTES.md). Same tiles, products and reduction order, so the two
-launches give identical results.
 
 Backward (no float atomics, fixed order):
 * grad_x: grid (S, cdiv(Cin, BLOCK_K)). Within segment s the rows hit are arg[s, :]. For each
@@ -40,18 +36,20 @@ from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_combine, block_c, cdiv,
                                     check_float, check_segments, fits_int32, group_rows, pow2,
-                                    seg_group, seg_group_at, seg_tile, segment_index_args,
-                                    sm_count, store_argmax)
+                                    seg_group, seg_tile, segment_index_args, store_argmax)
 
 # Tile settings per grouping: the faster of the candidates measured on the H100 by
 # benchmarks/tune_triton_ops.py (benchmarks/RESULTS.md, "Triton segment ops v2"). "dot" is the
 # products' input_precision: "ieee" (fp32 FMA, the default) or "tf32x3" (three TF32 passes on
 # the tensor cores, fp32-level error; a sweep variant).
+# src: 2,048-element tiles at 4 warps with tf32x3 products, the fastest passing variant of the
+# sweep of 2026-12-23 (H100; RESULTS.md, "Seventh series"): 0.329 ms at E = 4M against 0.375
+# for the earlier 1,024 / 2 warps / ieee, 1.34x the CUDA kernel; 0.090 ms at 262,144.
 CONFIG = {
-    "src": dict(budget=1024, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2,
-                max_c=64, block_k=32, programs_per_sm=6),
+    "src": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=4,
+                max_c=64, block_k=32, dot="tf32x3"),
     "perm": dict(budget=1024, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=2,
-                 max_c=64, block_k=32, programs_per_sm=6),
+                 max_c=64, block_k=32),
 }
 
 
@@ -94,90 +92,14 @@ def _lsm_fwd(x_ptr, w_ptr, b_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E,
                 wt = tl.load(w_ptr + cols[None, :] * CIN + kk[:, None],
                              mask=km[:, None] & cm[None, :], other=0.0).to(ACC)
                 y = tl.dot(xt, wt, acc=y, input_precision=DOT)
-        bv, bi = _tile_argmax(y, pm, loc, cm, bv, bi, BIG, SEGS, BLOCK_R, BLOCK_C)
+        y3 = tl.reshape(y, [SEGS, BLOCK_R, BLOCK_C])
+        m3 = pm[:, :, None] & cm[None, None, :]
+        v = tl.where(m3, y3, float("-inf"))
+        i3 = tl.where(m3, loc[None, :, None], BIG)
+        tv, ti = tl.reduce((v, i3), 1, argmax_combine)
+        bv, bi = argmax_combine(bv, bi, tv, ti)
     store_argmax(out_ptr, arg_ptr, perm_ptr, bv, bi, BIG, start, segs, sm, cols, cm, CMID,
                  HAS_PERM, IDX64)
-
-
-@triton.jit
-def _tile_argmax(y, pm, loc, cm, bv, bi, BIG, SEGS: tl.constexpr, BLOCK_R: tl.constexpr,
-                 BLOCK_C: tl.constexpr):
-    """The running (value, local index) winners bv / bi (SEGS, BLOCK_C) after one
-    (SEGS * BLOCK_R, BLOCK_C) tile y of the product, rows masked by pm (SEGS, BLOCK_R)."""
-    y3 = tl.reshape(y, [SEGS, BLOCK_R, BLOCK_C])
-    m3 = pm[:, :, None] & cm[None, None, :]
-    v = tl.where(m3, y3, float("-inf"))
-    i3 = tl.where(m3, loc[None, :, None], BIG)
-    tv, ti = tl.reduce((v, i3), 1, argmax_combine)
-    return argmax_combine(bv, bi, tv, ti)
-
-
-@triton.jit
-def _load_rows(x_ptr, row, pm, kk, km, CIN: tl.constexpr, M: tl.constexpr):
-    """The (M, BLOCK_K) tile of x at rows ``row`` (SEGS, BLOCK_R), masked rows as 0, in fp32."""
-    row2 = tl.reshape(row, [M])
-    pm2 = tl.reshape(pm, [M])
-    return tl.load(x_ptr + row2[:, None] * CIN + kk[None, :], mask=pm2[:, None] & km[None, :],
-                   other=0.0).to(tl.float32)
-
-
-@triton.jit
-def _lsm_fwd_loop(x_ptr, w_ptr, b_ptr, ptr_ptr, perm_ptr, out_ptr, arg_ptr, S, E, NPROG,
-                  CIN: tl.constexpr, CMID: tl.constexpr, HAS_PERM: tl.constexpr,
-                  IDX64: tl.constexpr, SEGS: tl.constexpr, BLOCK_R: tl.constexpr,
-                  BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr, DOT: tl.constexpr):
-    """Persistent form of _lsm_fwd for fp32 / fp16 / bf16 with CIN <= BLOCK_K (the same
-    products and reduction, so the same results bit for bit). Program p takes the groups p,
-    p + NPROG, ...; weight and bias are loaded once. One program per group (_lsm_fwd) leaves
-    each load with no work to hide behind: a program's ptr load, then its rows, then the
-    products, one after another. Here the loads run ahead of the reduction: while group g
-    is reduced, the first rows of group g + 1 are loaded, the perm entries of g + 2 and the
-    ptr entries of g + 3 (a prefetch past the last group is fully masked)."""
-    M: tl.constexpr = SEGS * BLOCK_R
-    pid = tl.program_id(0)
-    ngroups = tl.cdiv(S, SEGS)
-    cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
-    cm = cols < CMID
-    kk = tl.arange(0, BLOCK_K)
-    km = kk < CIN
-    bias = tl.load(b_ptr + cols, mask=cm, other=0.0).to(tl.float32)
-    wt = tl.load(w_ptr + cols[None, :] * CIN + kk[:, None], mask=km[:, None] & cm[None, :],
-                 other=0.0).to(tl.float32)
-    if IDX64:
-        BIG: tl.constexpr = 0x7FFFFFFFFFFFFFFF
-        IDX = tl.int64
-    else:
-        BIG: tl.constexpr = 0x7FFFFFFF
-        IDX = tl.int32
-    segs0, sm0, start0, n0 = seg_group_at(ptr_ptr, pid, S, E, SEGS, IDX64)
-    segs1, sm1, start1, n1 = seg_group_at(ptr_ptr, pid + NPROG, S, E, SEGS, IDX64)
-    segs2, sm2, start2, n2 = seg_group_at(ptr_ptr, pid + 2 * NPROG, S, E, SEGS, IDX64)
-    loc, row0, pm0 = group_rows(perm_ptr, start0, n0, 0, E, BLOCK_R, HAS_PERM, IDX64)
-    _, row1, pm1 = group_rows(perm_ptr, start1, n1, 0, E, BLOCK_R, HAS_PERM, IDX64)
-    xt0 = _load_rows(x_ptr, row0, pm0, kk, km, CIN, M)
-    for g in range(pid, ngroups, NPROG):
-        # loads for the groups ahead, issued before this group's arithmetic
-        xt1 = _load_rows(x_ptr, row1, pm1, kk, km, CIN, M)
-        _, row2, pm2 = group_rows(perm_ptr, start2, n2, 0, E, BLOCK_R, HAS_PERM, IDX64)
-        segs3, sm3, start3, n3 = seg_group_at(ptr_ptr, g + 3 * NPROG, S, E, SEGS, IDX64)
-        # group g: its first BLOCK_R rows per segment (loaded a step ago), then any further
-        y = tl.dot(xt0, wt, acc=tl.zeros([M, BLOCK_C], tl.float32) + bias[None, :],
-                   input_precision=DOT)
-        bv = tl.full([SEGS, BLOCK_C], float("-inf"), tl.float32)
-        bi = tl.full([SEGS, BLOCK_C], BIG, IDX)
-        bv, bi = _tile_argmax(y, pm0, loc, cm, bv, bi, BIG, SEGS, BLOCK_R, BLOCK_C)
-        maxn = tl.max(n0, axis=0)
-        for r0 in range(BLOCK_R, maxn, BLOCK_R):
-            locr, row, pm = group_rows(perm_ptr, start0, n0, r0, E, BLOCK_R, HAS_PERM, IDX64)
-            xt = _load_rows(x_ptr, row, pm, kk, km, CIN, M)
-            y = tl.dot(xt, wt, acc=tl.zeros([M, BLOCK_C], tl.float32) + bias[None, :],
-                       input_precision=DOT)
-            bv, bi = _tile_argmax(y, pm, locr, cm, bv, bi, BIG, SEGS, BLOCK_R, BLOCK_C)
-        store_argmax(out_ptr, arg_ptr, perm_ptr, bv, bi, BIG, start0, segs0, sm0, cols, cm,
-                     CMID, HAS_PERM, IDX64)
-        xt0, pm0, segs0, sm0, start0, n0 = xt1, pm1, segs1, sm1, start1, n1
-        row1, pm1, segs1, sm1, start1, n1 = row2, pm2, segs2, sm2, start2, n2
-        segs2, sm2, start2, n2 = segs3, sm3, start3, n3
 
 
 @triton.jit
@@ -283,19 +205,10 @@ def _lsm_op(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
         SEGS = cdiv(16, BR)
     BK = max(16, min(pow2(CIN), cfg.get("block_k", 32)))
     idx64 = not (fits_int32(E, CIN) and fits_int32(S + 1, CMID))
-    groups = cdiv(S, SEGS)
-    per_sm = cfg.get("programs_per_sm", 0)
-    if per_sm > 0 and not f64 and CIN <= BK:
-        nprog = torch.sym_min(groups, per_sm * sm_count(x.device))
-        launcher(_lsm_fwd_loop)[(nprog, cdiv(CMID, BC))](
-            x, weight, bias, ptr, perm_arg, out, arg, S, E, nprog, CIN=CIN, CMID=CMID,
-            HAS_PERM=has_perm, IDX64=idx64, SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC, BLOCK_K=BK,
-            DOT=cfg.get("dot", "ieee"), num_warps=nw)
-    else:
-        launcher(_lsm_fwd)[(groups, cdiv(CMID, BC))](
-            x, weight, bias, ptr, perm_arg, out, arg, S, E, CIN=CIN, CMID=CMID,
-            HAS_PERM=has_perm, IS_F64=f64, IDX64=idx64, SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC,
-            BLOCK_K=BK, DOT=cfg.get("dot", "ieee"), num_warps=nw)
+    launcher(_lsm_fwd)[(cdiv(S, SEGS), cdiv(CMID, BC))](
+        x, weight, bias, ptr, perm_arg, out, arg, S, E, CIN=CIN, CMID=CMID,
+        HAS_PERM=has_perm, IS_F64=f64, IDX64=idx64, SEGS=SEGS, BLOCK_R=BR, BLOCK_C=BC,
+        BLOCK_K=BK, DOT=cfg.get("dot", "ieee"), num_warps=nw)
     return out, arg
 
 
