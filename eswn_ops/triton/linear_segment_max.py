@@ -43,7 +43,7 @@ from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_combine, block_c
 # products' input_precision: "ieee" (fp32 FMA, the default) or "tf32x3" (three TF32 passes on
 # the tensor cores, fp32-level error; a sweep variant).
 # src: 2,048-element tiles at 4 warps with tf32x3 products, the fastest passing variant of the
-# sweep of 2026-12-23 (H100; RESULTS.md, "Seventh series"): 0.329 ms at E = 4M against 0.375
+# sweep of 2026-12-23 (H100; RESULTS.md, "Sixth series"): 0.329 ms at E = 4M against 0.375
 # for the earlier 1,024 / 2 warps / ieee, 1.34x the CUDA kernel; 0.090 ms at 262,144.
 CONFIG = {
     "src": dict(budget=2048, row_factor=1.0, min_r=4, max_r=64, max_segs=16, num_warps=4,
