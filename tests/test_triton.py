@@ -16,6 +16,7 @@ INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
 if not (INTERPRET or torch.cuda.is_available()):
     pytest.skip("needs CUDA or TRITON_INTERPRET=1", allow_module_level=True)
 
+import eswn_ops  # noqa: E402
 import eswn_ops.triton as T  # noqa: E402
 from eswn_ops import reference as R  # noqa: E402
 
@@ -355,6 +356,30 @@ def test_radius_edges_empty_and_errors():
         (a if name == "xa" else b)[1, 1] = float("inf") if name == "xa" else float("nan")
         with pytest.raises(ValueError, match=name):
             T.radius_edges(a, b, pa, pb, 1.5)
+
+
+@pytest.mark.parametrize("dtype,k", [(torch.float32, None), (torch.float64, None),
+                                     (torch.float32, 2)])
+def test_radius_edges_checks_offsets_itself(dtype, k):
+    # the op validates ptr_a / ptr_b in one kernel read with its one host read (the public
+    # wrapper leaves their values to it): the screened path (fp32), the exact one (fp64, k),
+    # int32 and int64 offsets, called directly and through eswn_ops under trusted_indices
+    xa = torch.randn(5, 3, dtype=dtype, device=DEV)
+    xb = torch.randn(4, 3, dtype=dtype, device=DEV)
+    t = lambda *v, dt=torch.int64: torch.tensor(v, dtype=dt, device=DEV)  # noqa: E731
+    cases = [(t(0, 3, 2, 5), t(0, 1, 2, 4), r"ptr_a must be non-decreasing, but ptr_a\[2\]"),
+             (t(0, 2, 4), t(0, 1, 4), r"ptr_a must end at the row count of xa \(5\)"),
+             (t(0, 2, 5), t(1, 1, 4), "ptr_b must start at 0"),
+             (t(0, 2, 5, dt=torch.int32), t(0, 1, 5, dt=torch.int32), "ptr_b must end")]
+    for pa, pb, msg in cases:
+        with pytest.raises(ValueError, match=msg):
+            T.radius_edges(xa, xb, pa, pb, 1.0, max_neighbors=k)
+        with eswn_ops.backend("triton"), eswn_ops.trusted_indices():
+            with pytest.raises(ValueError, match=msg):
+                eswn_ops.radius_edges(xa, xb, pa, pb, 1.0, max_neighbors=k)
+    src, dst, _ = T.radius_edges(xa, xb, t(0, 2, 5), t(0, 1, 4), 10.0, max_neighbors=k)
+    rs, rd, _ = R.radius_edges(xa, xb, t(0, 2, 5), t(0, 1, 4), 10.0, k)
+    assert torch.equal(src, rs) and torch.equal(dst, rd)
 
 
 def test_radius_edges_backward_direct_unsorted_dst():

@@ -563,6 +563,35 @@ def _row_dist(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, NB,
         tl.store(src_ptr + e, n + tl.zeros([BLOCK_E], tl.int64), mask=em)
 
 
+@triton.jit
+def _offsets_bad(p_ptr, NP, ROWS, BLOCK: tl.constexpr):
+    """1 where p (NP >= 1 entries) is not an offset array over ROWS rows (p[0] = 0, non-
+    decreasing, p[-1] = ROWS), else 0."""
+    bad = tl.zeros([BLOCK], tl.int32)
+    for i0 in range(0, NP, BLOCK):
+        i = i0 + tl.arange(0, BLOCK)
+        m = i < NP
+        v = tl.load(p_ptr + i, mask=m, other=0).to(tl.int64)
+        prev = tl.load(p_ptr + i - 1, mask=m & (i > 0), other=0).to(tl.int64)
+        b = ((i == 0) & (v != 0)) | ((i > 0) & (v < prev)) | ((i == NP - 1) & (v != ROWS))
+        bad = bad | (m & b).to(tl.int32)
+    return tl.max(bad, axis=0)
+
+
+@triton.jit
+def _ptr_check(pa_ptr, pb_ptr, out_ptr, NP, NA, NB, BLOCK: tl.constexpr):
+    """out = [ptr_a bad, ptr_b bad] (int64), read with the op's one host read: the offsets are
+    validated without host reads of their own (as the compiled op checks its host copy)."""
+    tl.store(out_ptr, _offsets_bad(pa_ptr, NP, NA, BLOCK).to(tl.int64))
+    tl.store(out_ptr + 1, _offsets_bad(pb_ptr, NP, NB, BLOCK).to(tl.int64))
+
+
+def _ptr_flags(ptr_a: Tensor, ptr_b: Tensor, NA: int, NB: int) -> Tensor:
+    out = torch.empty(2, dtype=torch.int64, device=ptr_a.device)
+    launcher(_ptr_check)[(1,)](ptr_a, ptr_b, out, ptr_a.numel(), NA, NB, BLOCK=64)
+    return out
+
+
 def _check_inputs(xa, xb, ptr_a, ptr_b, r):
     for name, t in (("xa", xa), ("xb", xb)):
         if t.dtype not in FLOAT_DTYPES:
@@ -661,7 +690,7 @@ def _row_terms_of(x: Tensor, sub: float, k: float, c: float):
     return t, m, bad
 
 
-def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
+def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, pbad):
     dev = xa.device
     NA, D = xa.shape
     NB = xb.shape[0]
@@ -699,7 +728,8 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
             FILL=False, **kw)
         incl = torch.cumsum(counts, 0, dtype=torch.int64)
         flags = [bad_a.max().to(torch.int64), bad_b.max().to(torch.int64), incl[-1]]
-    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
+    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev,
+                                               (ptr_a, ptr_b, NA, NB, pbad))
     if total > 0:
         fcnt = torch.zeros_like(counts) if check else counts
         launcher(_screen_pass)[grid](
@@ -714,11 +744,30 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
     return src, dst, dist
 
 
-def _sync_and_allocate(flags, max_edges, dtype, dev):
+def _raise_bad_offsets(p: Tensor, rows: int, name: str, xname: str):
+    """The error for offsets _ptr_check found bad, worded as the public checks word it (a host
+    copy of p: this error path only)."""
+    h = p.to(device="cpu", dtype=torch.int64).tolist()
+    if h[0] != 0:
+        raise ValueError(f"{name} must start at 0, got {h[0]}")
+    for i in range(1, len(h)):
+        if h[i] < h[i - 1]:
+            raise ValueError(f"{name} must be non-decreasing, but {name}[{i}] = {h[i]} < "
+                             f"{name}[{i - 1}] = {h[i - 1]}")
+    raise ValueError(f"{name} must end at the row count of {xname} ({rows}), got {h[-1]}")
+
+
+def _sync_and_allocate(flags, max_edges, dtype, dev, ptrs):
     """The op's one host synchronisation: ``flags`` = [xa non-finite, xb non-finite, edge
-    count] (device scalars); raises the input errors and the max_edges error before
-    allocating, then allocates (src, dst, dist)."""
-    bad_a, bad_b, total = torch.stack(flags).tolist()
+    count] (device scalars) and ``ptrs`` = (ptr_a, ptr_b, NA, NB, their _ptr_flags); raises
+    the input errors (the offsets first) and the max_edges error before allocating, then
+    allocates (src, dst, dist)."""
+    ptr_a, ptr_b, NA, NB, pbad = ptrs
+    bad_a, bad_b, total, bad_pa, bad_pb = torch.cat([torch.stack(flags), pbad]).tolist()
+    for bad, p, name, rows, xname in ((bad_pa, ptr_a, "ptr_a", NA, "xa"),
+                                      (bad_pb, ptr_b, "ptr_b", NB, "xb")):
+        if bad:
+            _raise_bad_offsets(p, rows, name, xname)
     if bad_a:
         raise ValueError("radius_edges: xa contains non-finite values (NaN or inf)")
     if bad_b:
@@ -732,7 +781,7 @@ def _sync_and_allocate(flags, max_edges, dtype, dev):
     return total, src, dst, dist
 
 
-def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges):
+def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges, pbad):
     dev = xa.device
     NA, D = xa.shape
     NB = xb.shape[0]
@@ -765,7 +814,8 @@ def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges):
         flags.append(row_ptr[-1])
     else:
         flags.append(torch.zeros((), dtype=torch.int64, device=dev))
-    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
+    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev,
+                                               (ptr_a, ptr_b, NA, NB, pbad))
     if total > 0:
         launcher(_radius_fill)[grid](
             xa, xb, lo, hi, r2, row_ptr, thr, need, src, dst, dist, NA, D, total,
@@ -780,9 +830,10 @@ def _radius_op(xa: Tensor, xb: Tensor, ptr_a: Tensor, ptr_b: Tensor, r: float,
     k = int(max_neighbors) if max_neighbors is not None and max_neighbors >= 0 else -1
     xa = xa.contiguous()
     xb = xb.contiguous()
+    pbad = _ptr_flags(ptr_a, ptr_b, xa.shape[0], xb.shape[0])
     if _use_screen(xa.dtype, k):
-        return _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges)
-    return _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges)
+        return _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, pbad)
+    return _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges, pbad)
 
 
 # triton_op decomposes into its body under FunctionalTensorMode (AOTDispatcher) so that
