@@ -361,9 +361,9 @@ def test_radius_edges_empty_and_errors():
 @pytest.mark.parametrize("dtype,k", [(torch.float32, None), (torch.float64, None),
                                      (torch.float32, 2)])
 def test_radius_edges_checks_offsets_itself(dtype, k):
-    # the op validates ptr_a / ptr_b in one kernel read with its one host read (the public
-    # wrapper leaves their values to it): the screened path (fp32), the exact one (fp64, k),
-    # int32 and int64 offsets, called directly and through eswn_ops under trusted_indices
+    # the op validates ptr_a / ptr_b on its host copy of them (the public wrapper leaves their
+    # values to it): the screened path (fp32), the exact one (fp64, k), int32 and int64
+    # offsets, called directly and through eswn_ops under trusted_indices
     xa = torch.randn(5, 3, dtype=dtype, device=DEV)
     xb = torch.randn(4, 3, dtype=dtype, device=DEV)
     t = lambda *v, dt=torch.int64: torch.tensor(v, dtype=dt, device=DEV)  # noqa: E731

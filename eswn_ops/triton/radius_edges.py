@@ -2,16 +2,22 @@
 
 Forward, fp32 / fp16 / bf16 inputs without max_neighbors: tensor-core screen + exact band
 ------------------------------------------------------------------------------------------
-(never an N x M buffer; one host read; src/dst identical to the direct-difference kernels
-further below, see "Exactness"; CONFIG["screen"] = False restores those for every dtype)
+(never an N x M buffer; two host reads, as the CUDA op: the offsets, then the edge total;
+src/dst identical to the direct-difference kernels further below, see "Exactness";
+CONFIG["screen"] = False restores those for every dtype)
+
+Every path first reads ptr_a / ptr_b to the host in one copy and checks them there (first 0,
+non-decreasing, last = the row count), raising the public wrapper's ValueError, which leaves
+their values to this op.
 
 0. ``_row_terms`` (one read of xa, one of xb): per row na = |a|^2 (fp32 direct sum of
    squares), ta = na - r2, the row's share of the margin ma = K0 + C na (below), and a
    non-finite flag (replaces torch isfinite().any()); for B: tb = nb, mb = C nb. A row with
    |x|^2 > ~FLT_MAX/4 (or NaN) gets m = +inf: always decided exactly, so the screen's
-   arithmetic cannot overflow unnoticed. A block table (torch, on device) cuts every pair's
-   A rows into blocks of BLOCK_N rows that never straddle two pairs (at most
-   cdiv(NA, BLOCK_N) + B blocks: a bound known on the host); each has its pair's B range.
+   arithmetic cannot overflow unnoticed. A block table (torch, on the host copy of the
+   offsets, then one copy to the device) cuts every pair's A rows into blocks of BLOCK_N rows
+   that never straddle two pairs (at most cdiv(NA, BLOCK_N) + B blocks: a bound known on the
+   host); each has its pair's B range.
 1. ``_screen_pass`` FILL=False, 1-D grid of blocks x S column parts: program (p, s) takes
    block p and the s-th of S equal parts (multiples of BLOCK_M columns) of its pair's B
    range; S = clamp(cdiv(NB / B, chunk_m), 1, max_parts) from host sizes only. Per
@@ -29,7 +35,7 @@ further below, see "Exactness"; CONFIG["screen"] = False restores those for ever
    per (row, part) in counts[NA, S] (int32) and a 64-bit mask of the part's tiles that hold
    hits (tile j -> bit min(j, 63)).
 2. incl = cumsum(counts flattened row-major) (torch): (row, part) owns output positions
-   [incl - count, incl). ONE host read fetches the total with the two non-finite flags;
+   [incl - count, incl). The second host read fetches the total with the two non-finite flags;
    errors (non-finite xa / xb, max_edges exceeded) are raised before src/dst/dist exist.
 3. ``_screen_pass`` FILL=True: the same grid; recomputes only the tiles whose bit is set,
    with the same tile code (so the same decisions), and writes dst of each hit at
@@ -121,7 +127,7 @@ Forward, fp64 or max_neighbors = k: direct differences everywhere (the original 
    d2 < T plus the first ``need`` (in dst order) with d2 == T: exactly "k nearest, ties to the
    smaller dst". Other rows get thr = r*r and need = inf (keep every hit). Kept count =
    min(count, k).
-2. row_ptr = cumsum(counts) (torch, on device); ONE host read fetches the total together with
+2. row_ptr = cumsum(counts) (torch, on device); the second host read fetches the total with
    the non-finite flags of xa and xb; errors (xa/xb non-finite, max_edges exceeded) are raised
    before src/dst/dist are allocated.
 3. ``_radius_fill``, same grid: recomputes the tiles in the same order (same code, so the same
@@ -563,33 +569,24 @@ def _row_dist(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, NB,
         tl.store(src_ptr + e, n + tl.zeros([BLOCK_E], tl.int64), mask=em)
 
 
-@triton.jit
-def _offsets_bad(p_ptr, NP, ROWS, BLOCK: tl.constexpr):
-    """1 where p (NP >= 1 entries) is not an offset array over ROWS rows (p[0] = 0, non-
-    decreasing, p[-1] = ROWS), else 0."""
-    bad = tl.zeros([BLOCK], tl.int32)
-    for i0 in range(0, NP, BLOCK):
-        i = i0 + tl.arange(0, BLOCK)
-        m = i < NP
-        v = tl.load(p_ptr + i, mask=m, other=0).to(tl.int64)
-        prev = tl.load(p_ptr + i - 1, mask=m & (i > 0), other=0).to(tl.int64)
-        b = ((i == 0) & (v != 0)) | ((i > 0) & (v < prev)) | ((i == NP - 1) & (v != ROWS))
-        bad = bad | (m & b).to(tl.int32)
-    return tl.max(bad, axis=0)
-
-
-@triton.jit
-def _ptr_check(pa_ptr, pb_ptr, out_ptr, NP, NA, NB, BLOCK: tl.constexpr):
-    """out = [ptr_a bad, ptr_b bad] (int64), read with the op's one host read: the offsets are
-    validated without host reads of their own (as the compiled op checks its host copy)."""
-    tl.store(out_ptr, _offsets_bad(pa_ptr, NP, NA, BLOCK).to(tl.int64))
-    tl.store(out_ptr + 1, _offsets_bad(pb_ptr, NP, NB, BLOCK).to(tl.int64))
-
-
-def _ptr_flags(ptr_a: Tensor, ptr_b: Tensor, NA: int, NB: int) -> Tensor:
-    out = torch.empty(2, dtype=torch.int64, device=ptr_a.device)
-    launcher(_ptr_check)[(1,)](ptr_a, ptr_b, out, ptr_a.numel(), NA, NB, BLOCK=64)
-    return out
+def _host_offsets(ptr_a: Tensor, ptr_b: Tensor, NA: int, NB: int):
+    """ptr_a / ptr_b on the host (int64, one read for both, as the CUDA op reads them), checked:
+    first 0, non-decreasing, last = the row count (the public wording)."""
+    n = ptr_a.numel()
+    h = torch.cat([ptr_a.to(torch.int64), ptr_b.to(torch.int64)]).cpu()
+    pa, pb = h[:n], h[n:]
+    for p, name, rows, xname in ((pa, "ptr_a", NA, "xa"), (pb, "ptr_b", NB, "xb")):
+        if int(p[0]) != 0:
+            raise ValueError(f"{name} must start at 0, got {int(p[0])}")
+        down = (p[1:] < p[:-1]).nonzero()
+        if down.numel():
+            i = int(down[0, 0]) + 1
+            raise ValueError(f"{name} must be non-decreasing, but {name}[{i}] = {int(p[i])} < "
+                             f"{name}[{i - 1}] = {int(p[i - 1])}")
+        if int(p[-1]) != rows:
+            raise ValueError(f"{name} must end at the row count of {xname} ({rows}), got "
+                             f"{int(p[-1])}")
+    return pa, pb
 
 
 def _check_inputs(xa, xb, ptr_a, ptr_b, r):
@@ -690,7 +687,7 @@ def _row_terms_of(x: Tensor, sub: float, k: float, c: float):
     return t, m, bad
 
 
-def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, pbad):
+def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, host_ptrs):
     dev = xa.device
     NA, D = xa.shape
     NB = xb.shape[0]
@@ -713,7 +710,13 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, pbad):
         ta, ma, bad_a = _row_terms_of(xa, 0.0 if every else r2h, K0, C)
         tb, mb, bad_b = _row_terms_of(xb, 0.0, 0.0, C)
         r2 = torch.full((1,), r2h, dtype=torch.float32, device=dev)  # r*r > FLT_MAX: inf
-        tab, G = _block_table(ptr_a, ptr_b, NA, NB, BN)
+        # the block table from the host copy: ~20 tiny ops on the CPU and one copy, instead of
+        # ~20 kernel launches that the GPU would wait for before the count pass
+        tab, G = _block_table(*host_ptrs, NA, NB, BN)
+        if dev.type == "cuda":
+            tab = tab.pin_memory().to(dev, non_blocking=True)
+        else:
+            tab = tab.to(dev)
         S = max(1, min(int(cfg["max_parts"]), cdiv(cdiv(NB, B), int(cfg["chunk_m"]))))
         counts = torch.zeros(NA * S, dtype=torch.int32, device=dev)
         tmask = torch.empty(G * S, dtype=torch.int64, device=dev)
@@ -728,8 +731,7 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, pbad):
             FILL=False, **kw)
         incl = torch.cumsum(counts, 0, dtype=torch.int64)
         flags = [bad_a.max().to(torch.int64), bad_b.max().to(torch.int64), incl[-1]]
-    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev,
-                                               (ptr_a, ptr_b, NA, NB, pbad))
+    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
     if total > 0:
         fcnt = torch.zeros_like(counts) if check else counts
         launcher(_screen_pass)[grid](
@@ -744,30 +746,11 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, pbad):
     return src, dst, dist
 
 
-def _raise_bad_offsets(p: Tensor, rows: int, name: str, xname: str):
-    """The error for offsets _ptr_check found bad, worded as the public checks word it (a host
-    copy of p: this error path only)."""
-    h = p.to(device="cpu", dtype=torch.int64).tolist()
-    if h[0] != 0:
-        raise ValueError(f"{name} must start at 0, got {h[0]}")
-    for i in range(1, len(h)):
-        if h[i] < h[i - 1]:
-            raise ValueError(f"{name} must be non-decreasing, but {name}[{i}] = {h[i]} < "
-                             f"{name}[{i - 1}] = {h[i - 1]}")
-    raise ValueError(f"{name} must end at the row count of {xname} ({rows}), got {h[-1]}")
-
-
-def _sync_and_allocate(flags, max_edges, dtype, dev, ptrs):
-    """The op's one host synchronisation: ``flags`` = [xa non-finite, xb non-finite, edge
-    count] (device scalars) and ``ptrs`` = (ptr_a, ptr_b, NA, NB, their _ptr_flags); raises
-    the input errors (the offsets first) and the max_edges error before allocating, then
-    allocates (src, dst, dist)."""
-    ptr_a, ptr_b, NA, NB, pbad = ptrs
-    bad_a, bad_b, total, bad_pa, bad_pb = torch.cat([torch.stack(flags), pbad]).tolist()
-    for bad, p, name, rows, xname in ((bad_pa, ptr_a, "ptr_a", NA, "xa"),
-                                      (bad_pb, ptr_b, "ptr_b", NB, "xb")):
-        if bad:
-            _raise_bad_offsets(p, rows, name, xname)
+def _sync_and_allocate(flags, max_edges, dtype, dev):
+    """The op's second host synchronisation (the first reads the offsets): ``flags`` = [xa
+    non-finite, xb non-finite, edge count] (device scalars); raises the input errors and the
+    max_edges error before allocating, then allocates (src, dst, dist)."""
+    bad_a, bad_b, total = torch.stack(flags).tolist()
     if bad_a:
         raise ValueError("radius_edges: xa contains non-finite values (NaN or inf)")
     if bad_b:
@@ -781,7 +764,7 @@ def _sync_and_allocate(flags, max_edges, dtype, dev, ptrs):
     return total, src, dst, dist
 
 
-def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges, pbad):
+def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges):
     dev = xa.device
     NA, D = xa.shape
     NB = xb.shape[0]
@@ -814,8 +797,7 @@ def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges, pbad):
         flags.append(row_ptr[-1])
     else:
         flags.append(torch.zeros((), dtype=torch.int64, device=dev))
-    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev,
-                                               (ptr_a, ptr_b, NA, NB, pbad))
+    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
     if total > 0:
         launcher(_radius_fill)[grid](
             xa, xb, lo, hi, r2, row_ptr, thr, need, src, dst, dist, NA, D, total,
@@ -830,10 +812,10 @@ def _radius_op(xa: Tensor, xb: Tensor, ptr_a: Tensor, ptr_b: Tensor, r: float,
     k = int(max_neighbors) if max_neighbors is not None and max_neighbors >= 0 else -1
     xa = xa.contiguous()
     xb = xb.contiguous()
-    pbad = _ptr_flags(ptr_a, ptr_b, xa.shape[0], xb.shape[0])
+    host_ptrs = _host_offsets(ptr_a, ptr_b, xa.shape[0], xb.shape[0])
     if _use_screen(xa.dtype, k):
-        return _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, pbad)
-    return _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges, pbad)
+        return _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, host_ptrs)
+    return _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges)
 
 
 # triton_op decomposes into its body under FunctionalTensorMode (AOTDispatcher) so that
