@@ -75,9 +75,9 @@ def radius_edges(
     # The compiled op checks the offsets' values itself, on the host copy of ptr_a / ptr_b it
     # needs anyway (csrc: check_offsets), the Triton op likewise on its host copy; both check
     # finiteness in the host read that sizes their output, raising ValueError naming
-    # ptr_a / ptr_b / xa / xb before anything is allocated. Checking here
-    # as well cost ~8 host syncs and five isfinite kernels (~0.12 ms of GPU time at B = 8,
-    # N = M = 4096, D = 240) per call on the GPU.
+    # ptr_a / ptr_b / xa / xb before anything is allocated. Checking here as well cost ~8
+    # host syncs and five isfinite kernels (~0.12 ms of GPU time at B = 8, N = M = 4096,
+    # D = 240) per call on the GPU.
     if be in ("compiled", "triton"):  # both ops check the offsets' values themselves
         V.ptr_shape(ptr_a, "ptr_a")
         V.ptr_shape(ptr_b, "ptr_b")

@@ -100,6 +100,12 @@ def ptr(p: Tensor, rows: int, name: str, rows_name: str) -> None:
     ptr_shape(p, name)
     if not value_checks_enabled():
         return
+    ptr_values(p, rows, name, rows_name)
+
+
+def ptr_values(p: Tensor, rows: int, name: str, rows_name: str) -> None:
+    """The value checks of ``ptr`` (first 0, non-decreasing, last = rows), always run: for an
+    op that checks its own host copy of the offsets whatever the caller trusts."""
     p64 = p.long()
     first = int(p64[0])
     last = int(p64[-1])

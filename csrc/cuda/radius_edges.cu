@@ -30,27 +30,10 @@ std::vector<int64_t> host_offsets(const at::Tensor& p, const char* name) {
   return std::vector<int64_t>(d, d + h.numel());
 }
 
-// Both offset tensors with one device -> host copy (one synchronisation instead of two).
-void host_offsets2(const at::Tensor& p, const char* pname, const at::Tensor& q, const char* qname,
-                   std::vector<int64_t>& hp, std::vector<int64_t>& hq) {
-  check_index_tensor(p, pname);
-  check_index_tensor(q, qname);
-  if (p.device() != q.device()) {
-    hp = host_offsets(p, pname);
-    hq = host_offsets(q, qname);
-    return;
-  }
-  at::Tensor both = at::cat({p.reshape({-1}).to(at::kLong), q.reshape({-1}).to(at::kLong)});
-  at::Tensor h = both.to(at::kCPU).contiguous();
-  const int64_t* d = h.data_ptr<int64_t>();
-  const int64_t np = p.numel();
-  hp.assign(d, d + np);
-  hq.assign(d + np, d + h.numel());
-}
-
-// ptr_a / ptr_b on the host without waiting for the work queued after them: one pinned copy
-// enqueued by start(), an event behind it, and finish() waiting for that event only. Offsets on
-// another device than the stream's, or on the CPU, take host_offsets2 in finish().
+// ptr_a / ptr_b on the host without waiting for the work queued after them: one pinned copy of
+// both, enqueued by the constructor, an event behind it, and finish() waiting for that event
+// only. Offsets on the CPU (no wait at all) or on another device than the stream's are copied
+// one by one in finish().
 class OffsetsCopy {
  public:
   OffsetsCopy(const at::Tensor& p, const at::Tensor& q) : p_(p), q_(q) {
@@ -69,7 +52,8 @@ class OffsetsCopy {
 
   void finish(std::vector<int64_t>& hp, std::vector<int64_t>& hq) {
     if (!async_) {
-      host_offsets2(p_, "ptr_a", q_, "ptr_b", hp, hq);
+      hp = host_offsets(p_, "ptr_a");
+      hq = host_offsets(q_, "ptr_b");
       return;
     }
     done_.synchronize();

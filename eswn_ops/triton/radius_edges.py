@@ -154,6 +154,7 @@ from torch import Tensor
 from torch._subclasses.functional_tensor import FunctionalTensorMode
 from torch.library import triton_op
 
+from eswn_ops import _validate as V
 from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._utils import (FLOAT_DTYPES, acc_dtype, any_zero, known_zero, block_c, cdiv,
                                     check_index, interpreting, seg_bounds)
@@ -570,22 +571,14 @@ def _row_dist(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, NB,
 
 
 def _host_offsets(ptr_a: Tensor, ptr_b: Tensor, NA: int, NB: int):
-    """ptr_a / ptr_b on the host (int64, one read for both, as the CUDA op reads them), checked:
-    first 0, non-decreasing, last = the row count (the public wording)."""
+    """ptr_a / ptr_b on the host (int64, one read for both, as the CUDA op reads them), checked
+    there by the public wrapper's value checks (first 0, non-decreasing, last = the row count),
+    whatever the caller trusts."""
     n = ptr_a.numel()
     h = torch.cat([ptr_a.to(torch.int64), ptr_b.to(torch.int64)]).cpu()
     pa, pb = h[:n], h[n:]
-    for p, name, rows, xname in ((pa, "ptr_a", NA, "xa"), (pb, "ptr_b", NB, "xb")):
-        if int(p[0]) != 0:
-            raise ValueError(f"{name} must start at 0, got {int(p[0])}")
-        down = (p[1:] < p[:-1]).nonzero()
-        if down.numel():
-            i = int(down[0, 0]) + 1
-            raise ValueError(f"{name} must be non-decreasing, but {name}[{i}] = {int(p[i])} < "
-                             f"{name}[{i - 1}] = {int(p[i - 1])}")
-        if int(p[-1]) != rows:
-            raise ValueError(f"{name} must end at the row count of {xname} ({rows}), got "
-                             f"{int(p[-1])}")
+    V.ptr_values(pa, NA, "ptr_a", "xa")
+    V.ptr_values(pb, NB, "ptr_b", "xb")
     return pa, pb
 
 
