@@ -209,18 +209,21 @@ if has sweep && $HAS_SEG_V2; then  # not part of "all": the v2 segment kernels' 
       --backends compiled --out "$J/rows_$t" 2>&1 | grep -v '^{' | tee -a "$LOG"
   done
 fi
-if has ncu; then  # not part of "all": Nsight Compute on the radius screen, where it may run
-  say "ncu: radius_screen_kernel (one launch)"
+if has ncu; then  # not part of "all": Nsight Compute on the kernels below their targets
+  # (benchmarks/ncu_targets.py launches each once; NCU_KERNELS narrows the regex), then the
+  # random-row ceilings of the perm-grouped ops (torch gathers / scatters, CUDA events)
+  say "ncu: ${NCU_KERNELS:=segment_max_v2|linear_segment_max_v2|segment_softmax_kernel|segment_mean_gather_kernel|radius_mask_fill|radius_screen}"
   if command -v ncu > /dev/null; then
-    timeout ${NCU_TIMEOUT:-90} ncu --kernel-name regex:radius_screen_kernel --launch-count 1 \
+    timeout ${NCU_TIMEOUT:-150} ncu --clock-control none --kernel-name "regex:$NCU_KERNELS" \
       --section SpeedOfLight --section Occupancy --section WarpStateStats \
       --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
-      python benchmarks/radius_gpu.py --backends compiled --out "$OUT/ncu_tmp" \
-      > "$OUT/ncu.log" 2>&1
-    echo "ncu exit $?" | tee -a "$LOG"; grep -v "^==PROF==" "$OUT/ncu.log" | tail -120 >> "$LOG"
+      --section SchedulerStats --section LaunchStats \
+      python benchmarks/ncu_targets.py > "$OUT/ncu.log" 2>&1
+    echo "ncu exit $?" | tee -a "$LOG"
   else
     echo "ncu: not installed" | tee -a "$LOG"
   fi
+  timeout 60 python benchmarks/ncu_targets.py --ops --ceilings --out "$J" 2>&1 | tee -a "$LOG"
 fi
 if has tune; then
   say "tune: Triton segment-op tiles"
