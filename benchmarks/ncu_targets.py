@@ -7,7 +7,7 @@ measure the ceilings of random row access that the perm-grouped ops are held aga
 Segment ops at E = 4,194,304, C = 16 (the graph of benchmarks/ops_gpu.py), compiled backend,
 one call each: segment_max (perm), linear_segment_max (src), segment_softmax (src, perm),
 segment_mean_gather (perm). radius_edges at B = 8, N = M = 4096, D = 240 (the data of
-benchmarks/radius_gpu.py), one call.
+benchmarks/radius_gpu.py), one call on each backend.
 
 --ceilings times, with CUDA events, torch's own row gathers and scatters of the same (E, 16)
 float32 rows through the same permutation: x[perm] (random 64-byte reads, streaming writes),
@@ -56,8 +56,10 @@ def radius_call(B=8, N=4096, D=240, k=32):
     xb = F.normalize(xb, dim=-1).reshape(B * N, D).to(dev)
     r = float(torch.cdist(xa[:N], xb[:N]).flatten().kthvalue(k * N).values)
     pa = (torch.arange(B + 1) * N).to(dev)
-    with eswn_ops.backend("compiled"):
-        eswn_ops.radius_edges(xa, xb, pa, pa, r)
+    for be in ("compiled", "triton"):  # the Triton one for its _screen_pass kernels
+        if be == "compiled" or eswn_ops.triton_available():
+            with eswn_ops.backend(be):
+                eswn_ops.radius_edges(xa, xb, pa, pa, r)
     torch.cuda.synchronize()
 
 

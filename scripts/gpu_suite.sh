@@ -212,7 +212,7 @@ fi
 if has ncu; then  # not part of "all": Nsight Compute on the kernels below their targets
   # (benchmarks/ncu_targets.py launches each once; NCU_KERNELS narrows the regex), then the
   # random-row ceilings of the perm-grouped ops (torch gathers / scatters, CUDA events)
-  say "ncu: ${NCU_KERNELS:=segment_max_v2|linear_segment_max_v2|segment_softmax_kernel|segment_mean_gather_kernel|radius_mask_fill|radius_screen}"
+  say "ncu: ${NCU_KERNELS:=segment_max_v2|linear_segment_max_v2|segment_softmax_kernel|segment_mean_gather_kernel|radius_mask_fill|radius_screen|_screen_pass}"
   if command -v ncu > /dev/null; then
     timeout ${NCU_TIMEOUT:-150} ncu --clock-control none --kernel-name "regex:$NCU_KERNELS" \
       --section SpeedOfLight --section Occupancy --section WarpStateStats \
