@@ -58,7 +58,7 @@ run_selfchecks() {
     local fc="$OUT/radius_fill.pt"
     timeout 60 python tests/cuda_radius_fill_check.py save "$fc" >> "$OUT/selfcheck.log" 2>&1 \
       || status=1
-    for evs in ESWN_RADIUS_MASK_BYTES=0 ESWN_RADIUS_VARIANT=old; do
+    for evs in ESWN_RADIUS_FILL=warp ESWN_RADIUS_MASK_BYTES=0 ESWN_RADIUS_VARIANT=old; do
       env $evs timeout 60 python tests/cuda_radius_fill_check.py compare "$fc" \
         >> "$OUT/selfcheck.log" 2>&1; rc=$?
       echo "radius fill check $evs: exit $rc ($(tail -1 "$OUT/selfcheck.log"))" | tee -a "$LOG"

@@ -292,8 +292,11 @@ void radius_impl(const at::Tensor& xa, const at::Tensor& xb, const std::vector<i
 //   ESWN_RADIUS_VARIANT     "new" (default) or "old" (the WMMA count + fill kernels)
 //   ESWN_RADIUS_MASK_BYTES  bitmask budget of the new variant in bytes (default 32 MiB);
 //                           rows past it are recomputed by a second screen, 0 = always
+//   ESWN_RADIUS_FILL        "block" (default: radius_mask_fill_block_kernel where it applies,
+//                           VEC4 rows of D <= 256) or "warp" (radius_mask_fill_kernel always)
 struct RadiusOptions {
   bool use_old = false;
+  bool warp_fill = false;
   int64_t mask_bytes = int64_t{32} << 20;
   std::string error;
 };
@@ -307,6 +310,13 @@ const RadiusOptions& radius_options() {
         o.use_old = true;
       else if (!s.empty() && s != "new")
         o.error = "ESWN_RADIUS_VARIANT must be 'new' or 'old', got '" + s + "'";
+    }
+    if (const char* v = std::getenv("ESWN_RADIUS_FILL")) {
+      const std::string s(v);
+      if (s == "warp")
+        o.warp_fill = true;
+      else if (!s.empty() && s != "block")
+        o.error = "ESWN_RADIUS_FILL must be 'block' or 'warp', got '" + s + "'";
     }
     const EnvCount mask = env_count("ESWN_RADIUS_MASK_BYTES");  // empty reads as unset
     if (!mask.ok)
@@ -445,11 +455,20 @@ void radius_screen_float(const at::Tensor& xa, const at::Tensor& xb,
   if (total == 0) return;
 
   if (n_cov > 0) {
-    auto kfn = vec4 ? radius_mask_fill_kernel<true> : radius_mask_fill_kernel<false>;
-    kfn<<<grid_for(n_cov, kMFWarps), kMFWarps * 32, 0, stream>>>(
-        xa.data_ptr<float>(), xb.data_ptr<float>(), M, n_cov, D, mask_p,
-        hits.data_ptr<int64_t>(), incl.data_ptr<int64_t>(), k, src.data_ptr<int64_t>(),
-        dst.data_ptr<int64_t>(), dist.data_ptr<float>());
+    if (vec4 && D <= 32 * kMFK && !radius_options().warp_fill) {
+      allow_dynamic_smem(radius_mask_fill_block_kernel, kMBSmem);
+      radius_mask_fill_block_kernel<<<grid_for(n_cov, kMFWarps), kMFWarps * 32, kMBSmem,
+                                      stream>>>(
+          xa.data_ptr<float>(), xb.data_ptr<float>(), M, n_cov, D, mask_p,
+          hits.data_ptr<int64_t>(), incl.data_ptr<int64_t>(), k, src.data_ptr<int64_t>(),
+          dst.data_ptr<int64_t>(), dist.data_ptr<float>());
+    } else {
+      auto kfn = vec4 ? radius_mask_fill_kernel<true> : radius_mask_fill_kernel<false>;
+      kfn<<<grid_for(n_cov, kMFWarps), kMFWarps * 32, 0, stream>>>(
+          xa.data_ptr<float>(), xb.data_ptr<float>(), M, n_cov, D, mask_p,
+          hits.data_ptr<int64_t>(), incl.data_ptr<int64_t>(), k, src.data_ptr<int64_t>(),
+          dst.data_ptr<int64_t>(), dist.data_ptr<float>());
+    }
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
   if (n_cov < NA && blk_begin < total_blocks) {

@@ -638,6 +638,118 @@ __device__ __forceinline__ void mf_d2_scalar(const float* __restrict__ arow,
   for (int u = 0; u < 4; ++u) w[u] = p[u];
 }
 
+// out[inc - cnt ..] = the column offsets (32 * lane + bit) of the set bits of each lane's word,
+// ascending over the warp (cnt = popc(word), inc = its inclusive prefix sum over the lanes; warp-
+// uniform call). Bits crowded into few words (the benchmark's ~32 hits of a row sit in 1-2 words)
+// go word by word, a lane per bit, rather than up to 32 iterations of the lane holding them;
+// scattered bits go lane by lane.
+__device__ __forceinline__ void mf_list_bits(uint32_t word, int cnt, int inc, int lane,
+                                             uint16_t* out) {
+  uint32_t nz = __ballot_sync(kFullMask, word != 0u);
+  const int most = static_cast<int>(__reduce_max_sync(kFullMask, static_cast<unsigned>(cnt)));
+  if (__popc(nz) < most) {
+    while (nz) {  // uniform
+      const int wl = __ffs(nz) - 1;
+      nz &= nz - 1;
+      const uint32_t wv = __shfl_sync(kFullMask, word, wl);
+      const int at = __shfl_sync(kFullMask, inc - cnt, wl);
+      if ((wv >> lane) & 1u)
+        out[at + __popc(wv & ((1u << lane) - 1u))] = static_cast<uint16_t>(wl * 32 + lane);
+    }
+  } else {
+    int p = inc - cnt;
+    uint32_t x = word;
+    while (x) {
+      const int bit = __ffs(x) - 1;
+      x &= x - 1;
+      out[p++] = static_cast<uint16_t>(lane * 32 + bit);
+    }
+  }
+}
+
+// One row n < n_cov of the warp kernel below (also the block kernel's path for a group of rows
+// that straddles two pairs): the warp's list `my`, A / B registers as described there.
+template <bool VEC4>
+__device__ __forceinline__ void mf_fill_row(const float* __restrict__ xa,
+                                            const float* __restrict__ xb, const RadiusMeta& meta,
+                                            int64_t D, const uint32_t* __restrict__ mask,
+                                            const int64_t* __restrict__ hits,
+                                            const int64_t* __restrict__ incl, int64_t k,
+                                            int64_t* __restrict__ src, int64_t* __restrict__ dst,
+                                            float* __restrict__ dist, int64_t n, uint16_t* my,
+                                            float4 (&a4)[kMFK], float4 (&b4)[kMFK],
+                                            float (&a1)[kMFK]) {
+  const int lane = threadIdx.x & 31;
+  const int Di = static_cast<int>(D);
+  const bool resident = Di <= 32 * kMFK;
+  const int q = lane & 7;   // VEC4: lane within its group
+  const int g = lane >> 3;  // VEC4: the group: edge i + g of step i
+  const int64_t h = hits[n];
+  if (h == 0 || (k >= 0 && h > k)) return;  // uniform
+  const int64_t b = find_bucket(meta.pa, meta.B, n);
+  const int64_t nl = n - meta.pa[b];
+  const int64_t b0 = meta.pb[b];
+  const int64_t tcn = meta.tc[b];
+  const int W = static_cast<int>(kSWords * tcn);  // M_pair < 2^31: W < 2^26
+  const uint32_t* rowm = mask + kSWords * (meta.slot[b] + nl * tcn);
+  const float* arow = xa + n * D;
+  const int64_t pos0 = incl[n] - h;
+  if (resident) {
+    if constexpr (VEC4)
+      mf_load4(arow + 4 * q, Di - 4 * q, a4);
+    else
+      mf_load1(arow + lane, Di - lane, a1);
+  }
+  int64_t run = 0;
+  for (int c0 = 0; c0 < W && run < h; c0 += 32) {
+    const uint32_t word = c0 + lane < W ? rowm[c0 + lane] : 0u;
+    const int cnt = __popc(word);
+    int inc = cnt;
+#pragma unroll
+    for (int o = 1; o < 32; o <<= 1) {
+      const int v = __shfl_up_sync(kFullMask, inc, o);
+      if (lane >= o) inc += v;
+    }
+    const int T = __shfl_sync(kFullMask, inc, 31);
+    if (T == 0) continue;  // uniform
+    mf_list_bits(word, cnt, inc, lane, my);  // my[0 .. T), ascending
+    __syncwarp();
+    const int64_t col0 = b0 + static_cast<int64_t>(c0) * 32;
+    for (int e0 = 0; e0 < T; e0 += 32) {
+      const int ne = min(T - e0, 32);
+      // lanes past ne repeat the last edge: computed in the last step, never written
+      const int col = my[e0 + min(lane, ne - 1)];
+      float mine = 0.f;
+      for (int i = 0; i < ne; i += 4) {  // edges i .. i+3 (uniform)
+        if constexpr (VEC4) {
+          const int64_t m = col0 + __shfl_sync(kFullMask, col, i + g);
+          const float w = mf_d2_vec4(arow, xb + m * D, Di, q, resident, a4, b4);
+          const float v = __shfl_sync(kFullMask, w, (lane & 3) * 8);  // edge i + lane % 4
+          if ((lane >> 2) == (i >> 2)) mine = v;
+        } else {
+          const float* br[4];
+#pragma unroll
+          for (int u = 0; u < 4; ++u)
+            br[u] = xb + (col0 + __shfl_sync(kFullMask, col, i + u)) * D;
+          float w[4];
+          mf_d2_scalar(arow, br, Di, lane, resident, a1, w);
+#pragma unroll
+          for (int u = 0; u < 4; ++u)
+            if (lane == i + u) mine = w[u];
+        }
+      }
+      if (lane < ne) {
+        const int64_t pos = pos0 + run + e0 + lane;
+        src[pos] = n;
+        dst[pos] = col0 + col;
+        dist[pos] = __fsqrt_rn(mine);
+      }
+    }
+    __syncwarp();  // the list is rewritten for the next words
+    run += T;
+  }
+}
+
 // Rows n < n_cov, one warp per row: the row's words (4 per column tile, ascending columns) are
 // read 32 at a time; a warp prefix sum of their popcounts gives every set bit its rank, the
 // bits' column offsets go to a per-warp list, and the warp takes the list 32 edges at a time,
@@ -655,13 +767,8 @@ __global__ void __launch_bounds__(kMFWarps * 32, 2)
                             int64_t* __restrict__ src, int64_t* __restrict__ dst,
                             float* __restrict__ dist) {
   __shared__ uint16_t list[kMFWarps][32 * 32];
-  const int lane = threadIdx.x & 31;
   const int warp = threadIdx.x >> 5;
   uint16_t* my = list[warp];
-  const int Di = static_cast<int>(D);
-  const bool resident = Di <= 32 * kMFK;
-  const int q = lane & 7;   // VEC4: lane within its group
-  const int g = lane >> 3;  // VEC4: the group: edge i + g of step i
   float4 a4[kMFK];  // VEC4: the lane's A values (resident) or scratch
   float4 b4[kMFK];  // VEC4: the B loads; zeros where the resident path never loads
   float a1[kMFK];   // scalar: the lane's A values (resident) or scratch
@@ -669,25 +776,91 @@ __global__ void __launch_bounds__(kMFWarps * 32, 2)
   for (int j = 0; j < kMFK; ++j) b4[j] = make_float4(0.f, 0.f, 0.f, 0.f);
   for (int64_t n = static_cast<int64_t>(blockIdx.x) * kMFWarps + warp; n < n_cov;
        n += static_cast<int64_t>(gridDim.x) * kMFWarps) {
+    mf_fill_row<VEC4>(xa, xb, meta, D, mask, hits, incl, k, src, dst, dist, n, my, a4, b4, a1);
+  }
+}
+
+// ---- bitmask fill, block variant (VEC4, D <= 32 kMFK; the default there) ------------------
+//
+// Why: radius_mask_fill_kernel's warps each read their own hits' B rows from L2. On the
+// benchmark's clustered data the 8 rows of a block hit nearly the same ~32 B rows, but the 8
+// warps miss in L1 at the same moment, so L2 served ~1 GB of B rows (148.6 us on the H100, the
+// L2 rate). Here the block stages, per 1024-column word group of its rows, the union of its rows'
+// hit columns in shared memory (kMBRows B rows at a time, each read from L2 once), and every
+// warp computes its own row's distances from there with mf_acc4: the same arithmetic on the same
+// values as the warp kernel, so the same bits (tests/cuda_radius_fill_check.py).
+// A group of 8 rows that straddles two pairs, or runs past n_cov, takes the warp kernel's code
+// (mf_fill_row) for each of its rows. Rows with no edge or with hits > k write nothing here (k:
+// radius_select_kernel), as in the warp kernel, but still take part in the block's barriers.
+constexpr int kMBRows = 32;  // B rows staged per step: 32 x 1 KB (D <= 256)
+constexpr size_t kMBSmem = static_cast<size_t>(kMBRows) * 32 * kMFK * sizeof(float) +
+                           kMFWarps * 32 * 32 * sizeof(uint16_t) +  // per-warp edge lists
+                           32 * 32 * sizeof(uint16_t) +             // the union's columns
+                           kMFWarps * 32 * sizeof(uint32_t);        // the rows' words
+
+// B row of smem slot s, lane q's float4s at 32 j + 4 q (j < kMFK, 32 j + 4 q < D), else kept
+// (the resident path's zeros): mf_load4<true>'s values, from shared memory.
+__device__ __forceinline__ void mb_load4(const float4* __restrict__ row4, int rem,
+                                         float4 (&v)[kMFK]) {
+#pragma unroll
+  for (int j = 0; j < kMFK; ++j)
+    if (32 * j < rem) v[j] = row4[8 * j];
+}
+
+__global__ void __launch_bounds__(kMFWarps * 32, 2)
+    radius_mask_fill_block_kernel(const float* __restrict__ xa, const float* __restrict__ xb,
+                                  RadiusMeta meta, int64_t n_cov, int64_t D,
+                                  const uint32_t* __restrict__ mask,
+                                  const int64_t* __restrict__ hits,
+                                  const int64_t* __restrict__ incl, int64_t k,
+                                  int64_t* __restrict__ src, int64_t* __restrict__ dst,
+                                  float* __restrict__ dist) {
+  extern __shared__ __align__(16) unsigned char mb_smem[];
+  float4* bsh = reinterpret_cast<float4*>(mb_smem);  // [kMBRows][8 kMFK] float4
+  uint16_t* lists = reinterpret_cast<uint16_t*>(bsh + kMBRows * 8 * kMFK);  // [warps][1024]
+  uint16_t* ulist = lists + kMFWarps * 1024;                                 // [1024]
+  uint32_t* wsh = reinterpret_cast<uint32_t*>(ulist + 1024);                 // [warps][32]
+  const int lane = threadIdx.x & 31;
+  const int warp = threadIdx.x >> 5;
+  uint16_t* my = lists + warp * 1024;
+  const int Di = static_cast<int>(D);
+  const int D4 = Di / 4;
+  const int q = lane & 7;
+  const int g = lane >> 3;
+  float4 a4[kMFK];
+  float4 b4[kMFK];
+  float a1[kMFK];  // unused (the scalar path's registers in mf_fill_row's signature)
+#pragma unroll
+  for (int j = 0; j < kMFK; ++j) a4[j] = b4[j] = make_float4(0.f, 0.f, 0.f, 0.f);
+  for (int64_t grp = blockIdx.x; grp * kMFWarps < n_cov; grp += gridDim.x) {
+    const int64_t n0 = grp * kMFWarps;
+    const int64_t n = n0 + warp;
+    // uniform over the block: every warp evaluates the same loads
+    const int64_t nl_last = n0 + kMFWarps - 1;
+    const int64_t b = nl_last < n_cov ? find_bucket(meta.pa, meta.B, n0) : int64_t{-1};
+    const bool same = b >= 0 && meta.pa[b + 1] > nl_last;
+    if (!same) {
+      if (n < n_cov) mf_fill_row<true>(xa, xb, meta, D, mask, hits, incl, k, src, dst, dist, n,
+                                       my, a4, b4, a1);
+      __syncthreads();  // the lists are reused by the next group
+      continue;
+    }
     const int64_t h = hits[n];
-    if (h == 0 || (k >= 0 && h > k)) continue;  // uniform
-    const int64_t b = find_bucket(meta.pa, meta.B, n);
+    const bool active = h > 0 && !(k >= 0 && h > k);
     const int64_t nl = n - meta.pa[b];
     const int64_t b0 = meta.pb[b];
     const int64_t tcn = meta.tc[b];
-    const int W = static_cast<int>(kSWords * tcn);  // M_pair < 2^31: W < 2^26
+    const int W = static_cast<int>(kSWords * tcn);
     const uint32_t* rowm = mask + kSWords * (meta.slot[b] + nl * tcn);
-    const float* arow = xa + n * D;
-    const int64_t pos0 = incl[n] - h;
-    if (resident) {
-      if constexpr (VEC4)
-        mf_load4(arow + 4 * q, Di - 4 * q, a4);
-      else
-        mf_load1(arow + lane, Di - lane, a1);
-    }
+    const int64_t pos0 = active ? incl[n] - h : 0;
+    if (active) mf_load4<true>(xa + n * D + 4 * q, Di - 4 * q, a4);
     int64_t run = 0;
-    for (int c0 = 0; c0 < W && run < h; c0 += 32) {
-      const uint32_t word = c0 + lane < W ? rowm[c0 + lane] : 0u;
+    int c0 = 0;
+    // every warp of the block takes the same word groups, while some row still has edges left
+    while (__syncthreads_or(c0 < W && active && run < h)) {
+      const uint32_t word = (active && c0 + lane < W) ? rowm[c0 + lane] : 0u;
+      wsh[warp * 32 + lane] = word;
+      // the row's own list: my[0 .. T), its bits' column offsets in the group, ascending
       const int cnt = __popc(word);
       int inc = cnt;
 #pragma unroll
@@ -696,64 +869,78 @@ __global__ void __launch_bounds__(kMFWarps * 32, 2)
         if (lane >= o) inc += v;
       }
       const int T = __shfl_sync(kFullMask, inc, 31);
-      if (T == 0) continue;  // uniform
-      // my[0 .. T): the set bits' column offsets, ascending. Bits crowded into few words (the
-      // benchmark's ~32 hits of a row sit in 1-2 words) go word by word, a lane per bit, rather
-      // than up to 32 iterations of the lane holding them; scattered bits go lane by lane.
-      uint32_t nz = __ballot_sync(kFullMask, word != 0u);
-      const int most = static_cast<int>(__reduce_max_sync(kFullMask, static_cast<unsigned>(cnt)));
-      if (__popc(nz) < most) {
-        while (nz) {  // uniform
-          const int wl = __ffs(nz) - 1;
-          nz &= nz - 1;
-          const uint32_t wv = __shfl_sync(kFullMask, word, wl);
-          const int at = __shfl_sync(kFullMask, inc - cnt, wl);
-          if ((wv >> lane) & 1u)
-            my[at + __popc(wv & ((1u << lane) - 1u))] = static_cast<uint16_t>(wl * 32 + lane);
-        }
-      } else {
-        int p = inc - cnt;
-        uint32_t x = word;
-        while (x) {
-          const int bit = __ffs(x) - 1;
-          x &= x - 1;
-          my[p++] = static_cast<uint16_t>(lane * 32 + bit);
-        }
+      mf_list_bits(word, cnt, inc, lane, my);
+      __syncthreads();  // wsh complete
+      uint32_t uw = 0;
+#pragma unroll
+      for (int w = 0; w < kMFWarps; ++w) uw |= wsh[w * 32 + lane];
+      const int ucnt = __popc(uw);
+      int uinc = ucnt;
+#pragma unroll
+      for (int o = 1; o < 32; o <<= 1) {
+        const int v = __shfl_up_sync(kFullMask, uinc, o);
+        if (lane >= o) uinc += v;
       }
-      __syncwarp();
+      const int U = __shfl_sync(kFullMask, uinc, 31);
+      const int upre = uinc - ucnt;  // union bits in the words before this lane's
+      if (warp == 0) mf_list_bits(uw, ucnt, uinc, lane, ulist);
       const int64_t col0 = b0 + static_cast<int64_t>(c0) * 32;
-      for (int e0 = 0; e0 < T; e0 += 32) {
-        const int ne = min(T - e0, 32);
-        // lanes past ne repeat the last edge: computed in the last step, never written
-        const int col = my[e0 + min(lane, ne - 1)];
-        float mine = 0.f;
-        for (int i = 0; i < ne; i += 4) {  // edges i .. i+3 (uniform)
-          if constexpr (VEC4) {
-            const int64_t m = col0 + __shfl_sync(kFullMask, col, i + g);
-            const float w = mf_d2_vec4(arow, xb + m * D, Di, q, resident, a4, b4);
+      int ea = 0;  // the row's next edge (its list is ascending, so are its union ranks)
+      for (int u0 = 0; u0 < U; u0 += kMBRows) {  // uniform
+        const int nu = min(U - u0, kMBRows);
+        __syncthreads();  // ulist written; the previous step's bsh readers are done
+        for (int i = threadIdx.x; i < nu * D4; i += kMFWarps * 32) {
+          const int s = i / D4;
+          const int e = i - s * D4;
+          bsh[s * 8 * kMFK + e] =
+              __ldg(reinterpret_cast<const float4*>(xb + (col0 + ulist[u0 + s]) * D) + e);
+        }
+        __syncthreads();
+        // the row's edges whose union rank lies in [u0, u0 + nu): my[ea .. eb)
+        int eb = ea;
+        while (true) {  // uniform in the warp
+          const int idx = eb + lane;
+          const int col = idx < T ? my[idx] : 0;
+          const int wl = col >> 5;
+          const uint32_t wv = __shfl_sync(kFullMask, uw, wl);
+          const int ur = __shfl_sync(kFullMask, upre, wl) + __popc(wv & ((1u << (col & 31)) - 1u));
+          const bool in = idx < T && ur < u0 + nu;
+          const uint32_t bal = __ballot_sync(kFullMask, in);
+          eb += __popc(bal);
+          if (bal != kFullMask) break;
+        }
+        for (int e0 = ea; e0 < eb; e0 += 32) {
+          const int ne = min(eb - e0, 32);
+          const int col = my[e0 + min(lane, ne - 1)];
+          // the edge's slot in bsh: its union rank - u0
+          const int wl = col >> 5;
+          const uint32_t wv = __shfl_sync(kFullMask, uw, wl);
+          const int slot = __shfl_sync(kFullMask, upre, wl) +
+                           __popc(wv & ((1u << (col & 31)) - 1u)) - u0;
+          float mine = 0.f;
+          for (int i = 0; i < ne; i += 4) {  // edges i .. i+3 (uniform)
+            const int sl = __shfl_sync(kFullMask, slot, i + g);
+            mb_load4(bsh + sl * 8 * kMFK + q, Di - 4 * q, b4);
+            float pp[4] = {0.f, 0.f, 0.f, 0.f};
+            mf_acc4(a4, b4, pp);
+            float w = __fadd_rn(__fadd_rn(pp[0], pp[1]), __fadd_rn(pp[2], pp[3]));
+#pragma unroll
+            for (int o = 1; o < 8; o <<= 1) w = __fadd_rn(w, __shfl_xor_sync(kFullMask, w, o));
             const float v = __shfl_sync(kFullMask, w, (lane & 3) * 8);  // edge i + lane % 4
             if ((lane >> 2) == (i >> 2)) mine = v;
-          } else {
-            const float* br[4];
-#pragma unroll
-            for (int u = 0; u < 4; ++u)
-              br[u] = xb + (col0 + __shfl_sync(kFullMask, col, i + u)) * D;
-            float w[4];
-            mf_d2_scalar(arow, br, Di, lane, resident, a1, w);
-#pragma unroll
-            for (int u = 0; u < 4; ++u)
-              if (lane == i + u) mine = w[u];
+          }
+          if (lane < ne) {
+            const int64_t pos = pos0 + run + e0 + lane;
+            src[pos] = n;
+            dst[pos] = col0 + col;
+            dist[pos] = __fsqrt_rn(mine);
           }
         }
-        if (lane < ne) {
-          const int64_t pos = pos0 + run + e0 + lane;
-          src[pos] = n;
-          dst[pos] = col0 + col;
-          dist[pos] = __fsqrt_rn(mine);
-        }
+        ea = eb;
       }
-      __syncwarp();  // the list is rewritten for the next words
+      __syncthreads();  // lists, ulist and wsh are rewritten for the next word group
       run += T;
+      c0 += 32;
     }
   }
 }
