@@ -30,6 +30,24 @@ def cdist_threshold(xa, xb, B, N, M, r):
     return b * N + n, b * M + m, d[b, n, m]
 
 
+def _with_config(fn, cfg):
+    """fn run with the Triton radius_edges CONFIG changed by cfg (restored after each call)."""
+    import importlib
+
+    RE = importlib.import_module("eswn_ops.triton.radius_edges")
+
+    def run():
+        saved = dict(RE.CONFIG)
+        RE.CONFIG.update(cfg)
+        try:
+            return fn()
+        finally:
+            RE.CONFIG.clear()
+            RE.CONFIG.update(saved)
+
+    return run
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--batch", type=int, default=8)
@@ -67,30 +85,38 @@ def main(argv=None):
     rows.append(dict(variant="cdist+threshold+nonzero", ms=ms, peak_bytes=ref_peak,
                      edges=ref[0].numel(), out_bytes=out_bytes))
     runs = {rows[0]["variant"]: (None, baseline)}  # variant -> (backend, function), --profile
+    variants = []  # (label, backend, Triton CONFIG changes)
     for be in args.backends:
-        if not ((be == "compiled" and eswn_ops.compiled_has_cuda()) or
-                (be == "triton" and eswn_ops.triton_available())):
-            continue
+        if be == "compiled" and eswn_ops.compiled_has_cuda():
+            variants.append((be, be, {}))
+        if be == "triton" and eswn_ops.triton_available():
+            variants.append((be, be, {}))
+            # the count pass as one (tile, K chunk) loop (eswn_ops.triton.radius_edges)
+            variants.append(("triton, flat count", be, {"flat_count": True}))
+    for label, be, cfg in variants:
+        fn = ours
+        if cfg:
+            fn = _with_config(ours, cfg)
         with eswn_ops.backend(be):
-            got, peak = peak_extra(ours)
-            ms = cuda_time(ours, warmup=2, repeats=10)
+            got, peak = peak_extra(fn)
+            ms = cuda_time(fn, warmup=2, repeats=10)
         same = got[0].numel() == ref[0].numel()
-        rows.append(dict(variant=f"radius_edges[{be}]", ms=ms, peak_bytes=peak,
+        rows.append(dict(variant=f"radius_edges[{label}]", ms=ms, peak_bytes=peak,
                          edges=got[0].numel(), out_bytes=sum(t.numel() * t.element_size()
                                                              for t in got),
                          same_count_as_cdist=same))
-        runs[rows[-1]["variant"]] = (be, ours)
+        runs[rows[-1]["variant"]] = (be, fn)
         print(json.dumps(rows[-1]), flush=True)
     m = meta()
     print(f"\nradius_edges B={B} N=M={N} D={D} r={r:.4f} ({m['card']}, torch {m['torch']}, "
           f"{m['date']}, commit {m['commit']})")
     base = rows[0]
-    print(f"{'variant':<26} {'edges':>9} {'ms':>9} {'peak MiB':>10} {'peak/out':>9} "
+    print(f"{'variant':<36} {'edges':>9} {'ms':>9} {'peak MiB':>10} {'peak/out':>9} "
           f"{'speedup':>8}")
     for r_ in rows:
         r_["speedup_vs_cdist"] = base["ms"] / r_["ms"]
         r_["peak_over_output"] = r_["peak_bytes"] / max(r_["out_bytes"], 1)
-        print(f"{r_['variant']:<26} {r_['edges']:>9} {r_['ms']:>9.2f} "
+        print(f"{r_['variant']:<36} {r_['edges']:>9} {r_['ms']:>9.2f} "
               f"{r_['peak_bytes'] / 2**20:>10.1f} {r_['peak_over_output']:>9.2f} "
               f"{r_['speedup_vs_cdist']:>7.2f}x")
     if args.profile:  # after the table: a profiler failure must not cost the timings above

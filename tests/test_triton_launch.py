@@ -343,10 +343,10 @@ def test_every_launch_site_takes_the_cached_path(site_checks, monkeypatch):
     pb = torch.tensor([0, 4, 7], device=dev)
     saved = dict(RE.CONFIG)
     try:
-        for screen in (True, False):
-            RE.CONFIG.update(screen=screen, block_n=32, block_m=32, block_k=16, num_warps=4,
-                             num_stages=2, chunk_m=64, exact_rows=16, norm_block_r=8,
-                             dist_block_e=16, dist_block_d=16)
+        for screen, flat in ((True, False), (True, True), (False, False)):
+            RE.CONFIG.update(screen=screen, flat_count=flat, block_n=32, block_m=32,
+                             block_k=16, num_warps=4, num_stages=2, chunk_m=64, exact_rows=16,
+                             norm_block_r=8, dist_block_e=16, dist_block_d=16)
             _, _, dist = T.radius_edges(xa, xb, pa, pb, 3.0)
             _, _, dk = T.radius_edges(xa, xb, pa, pb, 3.0, max_neighbors=2)
             (dist.sum() + dk.sum()).backward()

@@ -28,10 +28,12 @@ SMALL = dict(block_n=32, block_m=32, block_k=16, num_warps=4, num_stages=2, chun
 HUGE = 1e30
 
 
-@pytest.fixture(autouse=True)
-def _small_tiles():
+@pytest.fixture(autouse=True, params=[False, True], ids=["tiles", "flat"])
+def _small_tiles(request):
+    """Every test with the count pass as _screen_pass's per-tile loops and as the flattened
+    _screen_count_flat (CONFIG["flat_count"]): the same counts, so the same results."""
     saved = dict(RE.CONFIG)
-    RE.CONFIG.update(SMALL)
+    RE.CONFIG.update(SMALL, flat_count=request.param)
     yield
     RE.CONFIG.clear()
     RE.CONFIG.update(saved)
@@ -113,6 +115,17 @@ def test_one_pair_bigger_than_parts_and_one_part():
     want = exact(xa, xb, pa, pb, r)
     check(xa, xb, pa, pb, r, want, chunk_m=1024)
     check(xa, xb, pa, pb, r, want, chunk_m=32, max_parts=3)
+
+
+def test_more_than_63_tiles_in_a_part():
+    # tiles 63 and on share tmask bit 63; _screen_count_flat takes them with the per-tile code
+    gen = torch.Generator().manual_seed(12)
+    xa, xb, pa, pb = pairs_case(gen, [10, 4], [2100, 40], 3)
+    r = radius_for(xa, xb, pa, pb, per_row=20.0)
+    want = exact(xa, xb, pa, pb, r)
+    assert want[1].max() >= 63 * 32  # edges past the 63rd tile of the one part
+    check(xa, xb, pa, pb, r, want, chunk_m=4096, max_parts=1)
+    check(xa, xb, pa, pb, r, want, chunk_m=4096, max_parts=1, margin_scale=HUGE)
 
 
 def test_large_norms_emulated_tf32():

@@ -174,6 +174,7 @@ CONFIG = {
     "block_k": 32,             # K chunk of tl.dot
     "num_warps": 8,
     "num_stages": 3,
+    "flat_count": False,       # count pass as one (tile, K chunk) loop (_screen_count_flat)
     "exact_rows": 32,          # rows per step of the exact branch
     "chunk_m": 512,            # target B columns per program (sets the column parts S)
     "max_parts": 64,           # cap on S (counts are NA x S int32)
@@ -543,6 +544,107 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
 
 
 @triton.jit
+def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr,
+                       cnt_ptr, tmask_ptr, D, S, PREC: tl.constexpr, NATIVE: tl.constexpr,
+                       EMU_TF32: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr,
+                       BLOCK_K: tl.constexpr, EXACT_R: tl.constexpr):
+    """The count pass of ``_screen_pass`` (FILL=False, ALL=False) with its first 63 tiles as
+    one loop over (tile, K chunk), so that Triton's pipeliner, which pipelines innermost loops
+    only, keeps the next tile's first chunks in flight while a tile is classified (in
+    _screen_pass each tile's K loop, 8 chunks at D = 240, starts with an empty pipeline). The
+    loop must hold no inner loop: a tile with a near element only sets its bit in ``nmask``
+    there and adds nothing; after the loop those tiles are counted by the exact branch, and
+    tiles from the 64th on by _screen_pass's own per-tile code (they share tmask bit 63).
+    Same tiles, same products in the same order (tl.dot over the same K chunks), same
+    decisions: counts and tmask equal _screen_pass's."""
+    pid = tl.program_id(0)
+    p = pid // S
+    s = pid - p * S
+    row0 = tl.load(tab_ptr + p * 4)
+    row1 = tl.load(tab_ptr + p * 4 + 1)
+    lo = tl.load(tab_ptr + p * 4 + 2)
+    hi = tl.load(tab_ptr + p * 4 + 3)
+    part = tl.cdiv(tl.cdiv(hi - lo, S), BLOCK_M) * BLOCK_M
+    c0 = lo + s * part
+    c1 = tl.minimum(c0 + part, hi)
+    rows = row0 + tl.arange(0, BLOCK_N)
+    rv = rows < row1
+    r2 = tl.load(r2_ptr)
+    ta = tl.load(ta_ptr + rows, mask=rv, other=float("inf"))
+    ma = tl.load(ma_ptr + rows, mask=rv, other=0.0)
+    slot = rows * S + s
+    run = tl.zeros([BLOCK_N], tl.int32)
+    tmask = (pid * 0).to(tl.int64)
+    nmask = (pid * 0).to(tl.int64)
+    ntiles = tl.maximum(tl.cdiv(c1 - c0, BLOCK_M), 0)
+    nflat = tl.minimum(ntiles, 63)
+    KS = tl.cdiv(D, BLOCK_K)
+    kk = tl.arange(0, BLOCK_K)
+    jj = tl.arange(0, BLOCK_M)
+    acc = tl.zeros([BLOCK_N, BLOCK_M], tl.float32)
+    for it in range(0, nflat * KS):
+        t = it // KS
+        k = (it - t * KS) * BLOCK_K
+        cols = c0 + t * BLOCK_M + jj
+        cv = cols < c1
+        km = kk < D - k
+        a = tl.load(xa_ptr + rows[:, None] * D + (k + kk)[None, :],
+                    mask=rv[:, None] & km[None, :], other=0.0)
+        b = tl.load(xb_ptr + cols[None, :] * D + (k + kk)[:, None],
+                    mask=km[:, None] & cv[None, :], other=0.0)
+        if NATIVE:
+            acc = tl.dot(a, b, acc)
+        else:
+            a = a.to(tl.float32)
+            b = b.to(tl.float32)
+            if EMU_TF32:
+                a = (a.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
+                b = (b.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
+            acc = tl.dot(a, b, acc, input_precision=PREC)
+        if k + BLOCK_K >= D:  # the tile's last chunk: classify it (as _screen_tile does)
+            tb = tl.load(tb_ptr + cols, mask=cv, other=float("inf"))
+            mb = tl.load(mb_ptr + cols, mask=cv, other=0.0)
+            e = (ta[:, None] + tb[None, :]) - 2.0 * acc
+            hit = e <= 0.0
+            near = ~(tl.abs(e) > (ma[:, None] + mb[None, :]))
+            near_any = tl.max(tl.max(near.to(tl.int32), axis=1), axis=0) > 0
+            cnt = tl.where(near_any, 0, tl.sum(hit.to(tl.int32), axis=1))
+            run += cnt
+            bit = (pid * 0 + 1).to(tl.int64) << t.to(tl.int64)
+            tmask = tmask | tl.where(tl.sum(cnt, axis=0) > 0, bit, 0)
+            nmask = nmask | tl.where(near_any, bit, 0)
+            acc = tl.zeros([BLOCK_N, BLOCK_M], tl.float32)
+    for t in range(0, 63):  # the near tiles, decided exactly
+        if ((nmask >> t) & 1) != 0:
+            cols = c0 + t * BLOCK_M + jj
+            cv = cols < c1
+            cnt = tl.zeros([BLOCK_N], tl.int32)
+            for rr in range(0, BLOCK_N, EXACT_R):
+                srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv, r2, D,
+                                            EXACT_R, BLOCK_M)
+                cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
+            run += cnt
+            tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << t)
+    for m in range(c0 + 63 * BLOCK_M, c1, BLOCK_M):  # tiles 63 .. (bit 63)
+        cols = m + jj
+        cv = cols < c1
+        hit, near_any = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma,
+                                     cols, cv, D, False, PREC, NATIVE, EMU_TF32,
+                                     BLOCK_N, BLOCK_M, BLOCK_K)
+        cnt = tl.sum(hit.to(tl.int32), axis=1)
+        if near_any:
+            cnt = tl.zeros([BLOCK_N], tl.int32)
+            for rr in range(0, BLOCK_N, EXACT_R):
+                srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv, r2, D,
+                                            EXACT_R, BLOCK_M)
+                cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
+        run += cnt
+        tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << 63)
+    tl.store(cnt_ptr + slot, run, mask=rv)
+    tl.store(tmask_ptr + pid, tmask)
+
+
+@triton.jit
 def _row_dist(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, NB, D, S, TOTAL,
               BLOCK_E: tl.constexpr, BLOCK_D: tl.constexpr):
     """Program per A row n: its edges [start, end) (from the per-(row, part) offsets) get
@@ -719,9 +821,16 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, host_ptrs):
                   CHECK=check, num_warps=cfg["num_warps"],
                   num_stages=cfg["num_stages"])
         grid = (G * S,)
-        launcher(_screen_pass)[grid](
-            xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, tmask, tmask, tmask, D, S, 0,
-            FILL=False, **kw)
+        if cfg["flat_count"] and not every:
+            launcher(_screen_count_flat)[grid](
+                xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, D, S, PREC=prec,
+                NATIVE=native, EMU_TF32=bool(cfg["emulate_tf32"]), BLOCK_N=BN, BLOCK_M=BM,
+                BLOCK_K=BK, EXACT_R=min(cfg["exact_rows"], BN), num_warps=cfg["num_warps"],
+                num_stages=cfg["num_stages"])
+        else:
+            launcher(_screen_pass)[grid](
+                xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, tmask, tmask, tmask, D, S, 0,
+                FILL=False, **kw)
         incl = torch.cumsum(counts, 0, dtype=torch.int64)
         flags = [bad_a.max().to(torch.int64), bad_b.max().to(torch.int64), incl[-1]]
     total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
