@@ -158,7 +158,13 @@ RadiusMeta upload_meta(const MetaPlan& P, const at::Device& dev, at::Tensor& kee
 // src / dst / dist (int64, int64, xa's dtype); returns the edge count.
 int64_t sync_and_allocate(const at::Tensor& info, int64_t max_edges, const at::Tensor& xa,
                           at::Tensor& src, at::Tensor& dst, at::Tensor& dist) {
-  at::Tensor info_h = info.to(at::kCPU);
+  // through pinned memory (the caching host allocator's block): no staging copy in the driver,
+  // which a pageable destination needs, on the op's critical path (the GPU idles until the
+  // fill is launched)
+  at::Tensor info_h =
+      at::empty({info.numel()}, at::TensorOptions().dtype(at::kLong).pinned_memory(true));
+  info_h.copy_(info, /*non_blocking=*/true);
+  at::cuda::getCurrentCUDAStream().synchronize();
   const int64_t* ih = info_h.data_ptr<int64_t>();
   TORCH_CHECK_VALUE(ih[1] == 0, "radius_edges: xa contains non-finite values (NaN or inf)");
   TORCH_CHECK_VALUE(ih[2] == 0, "radius_edges: xb contains non-finite values (NaN or inf)");
