@@ -310,20 +310,18 @@ struct RadiusOptions {
 const RadiusOptions& radius_options() {
   static const RadiusOptions opts = [] {
     RadiusOptions o;
-    if (const char* v = std::getenv("ESWN_RADIUS_VARIANT")) {
+    // a two-way choice: unset, empty or `dflt` keeps false, `alt` sets it, anything else errs
+    auto choice = [&o](const char* name, const char* dflt, const char* alt, bool& flag) {
+      const char* v = std::getenv(name);
+      if (!v) return;
       const std::string s(v);
-      if (s == "old")
-        o.use_old = true;
-      else if (!s.empty() && s != "new")
-        o.error = "ESWN_RADIUS_VARIANT must be 'new' or 'old', got '" + s + "'";
-    }
-    if (const char* v = std::getenv("ESWN_RADIUS_FILL")) {
-      const std::string s(v);
-      if (s == "warp")
-        o.warp_fill = true;
-      else if (!s.empty() && s != "block")
-        o.error = "ESWN_RADIUS_FILL must be 'block' or 'warp', got '" + s + "'";
-    }
+      if (s == alt)
+        flag = true;
+      else if (!s.empty() && s != dflt)
+        o.error = std::string(name) + " must be '" + dflt + "' or '" + alt + "', got '" + s + "'";
+    };
+    choice("ESWN_RADIUS_VARIANT", "new", "old", o.use_old);
+    choice("ESWN_RADIUS_FILL", "block", "warp", o.warp_fill);
     const EnvCount mask = env_count("ESWN_RADIUS_MASK_BYTES");  // empty reads as unset
     if (!mask.ok)
       o.error = "ESWN_RADIUS_MASK_BYTES must be a byte count >= 0, got '" + mask.text + "'";

@@ -638,6 +638,16 @@ __device__ __forceinline__ void mf_d2_scalar(const float* __restrict__ arow,
   for (int u = 0; u < 4; ++u) w[u] = p[u];
 }
 
+// Inclusive prefix sum of v over the warp's lanes (shfl_up tree; warp-uniform call).
+__device__ __forceinline__ int warp_inclusive_sum(int v, int lane) {
+#pragma unroll
+  for (int o = 1; o < 32; o <<= 1) {
+    const int t = __shfl_up_sync(kFullMask, v, o);
+    if (lane >= o) v += t;
+  }
+  return v;
+}
+
 // out[inc - cnt ..] = the column offsets (32 * lane + bit) of the set bits of each lane's word,
 // ascending over the warp (cnt = popc(word), inc = its inclusive prefix sum over the lanes; warp-
 // uniform call). Bits crowded into few words (the benchmark's ~32 hits of a row sit in 1-2 words)
@@ -704,12 +714,7 @@ __device__ __forceinline__ void mf_fill_row(const float* __restrict__ xa,
   for (int c0 = 0; c0 < W && run < h; c0 += 32) {
     const uint32_t word = c0 + lane < W ? rowm[c0 + lane] : 0u;
     const int cnt = __popc(word);
-    int inc = cnt;
-#pragma unroll
-    for (int o = 1; o < 32; o <<= 1) {
-      const int v = __shfl_up_sync(kFullMask, inc, o);
-      if (lane >= o) inc += v;
-    }
+    const int inc = warp_inclusive_sum(cnt, lane);
     const int T = __shfl_sync(kFullMask, inc, 31);
     if (T == 0) continue;  // uniform
     mf_list_bits(word, cnt, inc, lane, my);  // my[0 .. T), ascending
@@ -862,12 +867,7 @@ __global__ void __launch_bounds__(kMFWarps * 32, 2)
       wsh[warp * 32 + lane] = word;
       // the row's own list: my[0 .. T), its bits' column offsets in the group, ascending
       const int cnt = __popc(word);
-      int inc = cnt;
-#pragma unroll
-      for (int o = 1; o < 32; o <<= 1) {
-        const int v = __shfl_up_sync(kFullMask, inc, o);
-        if (lane >= o) inc += v;
-      }
+      const int inc = warp_inclusive_sum(cnt, lane);
       const int T = __shfl_sync(kFullMask, inc, 31);
       mf_list_bits(word, cnt, inc, lane, my);
       __syncthreads();  // wsh complete
@@ -875,12 +875,7 @@ __global__ void __launch_bounds__(kMFWarps * 32, 2)
 #pragma unroll
       for (int w = 0; w < kMFWarps; ++w) uw |= wsh[w * 32 + lane];
       const int ucnt = __popc(uw);
-      int uinc = ucnt;
-#pragma unroll
-      for (int o = 1; o < 32; o <<= 1) {
-        const int v = __shfl_up_sync(kFullMask, uinc, o);
-        if (lane >= o) uinc += v;
-      }
+      const int uinc = warp_inclusive_sum(ucnt, lane);
       const int U = __shfl_sync(kFullMask, uinc, 31);
       const int upre = uinc - ucnt;  // union bits in the words before this lane's
       if (warp == 0) mf_list_bits(uw, ucnt, uinc, lane, ulist);

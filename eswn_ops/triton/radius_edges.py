@@ -466,6 +466,35 @@ def _emit(dst_ptr, hit, cols, base, run, lim):
 
 
 @triton.jit
+def _program_block(pid, S, tab_ptr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr):
+    """Program (block p, column part s) of the screen passes: (p, s, row0, row1, c0, c1,
+    rows, rv): the block's rows and the part's columns [c0, c1) of its pair's B range."""
+    p = pid // S
+    s = pid - p * S
+    row0 = tl.load(tab_ptr + p * 4)
+    row1 = tl.load(tab_ptr + p * 4 + 1)
+    lo = tl.load(tab_ptr + p * 4 + 2)
+    hi = tl.load(tab_ptr + p * 4 + 3)
+    part = tl.cdiv(tl.cdiv(hi - lo, S), BLOCK_M) * BLOCK_M
+    c0 = lo + s * part
+    c1 = tl.minimum(c0 + part, hi)
+    rows = row0 + tl.arange(0, BLOCK_N)
+    return s, row0, row1, c0, c1, rows, rows < row1
+
+
+@triton.jit
+def _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R: tl.constexpr,
+                 BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr):
+    """Hits per row of the block in one tile, decided by the exact branch."""
+    cnt = tl.zeros([BLOCK_N], tl.int32)
+    for rr in range(0, BLOCK_N, EXACT_R):
+        srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv, r2, D,
+                                    EXACT_R, BLOCK_M)
+        cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
+    return cnt
+
+
+@triton.jit
 def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr,
                  cnt_ptr, tmask_ptr, incl_ptr, dst_ptr, fcnt_ptr, D, S, TOTAL,
                  FILL: tl.constexpr, ALL: tl.constexpr, PREC: tl.constexpr,
@@ -478,17 +507,7 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
     the same decisions) and writes dst of each hit at its canonical position (CHECK: and its
     hit counts into fcnt). The exact branch works on EXACT_R rows at a time (registers)."""
     pid = tl.program_id(0)
-    p = pid // S
-    s = pid - p * S
-    row0 = tl.load(tab_ptr + p * 4)
-    row1 = tl.load(tab_ptr + p * 4 + 1)
-    lo = tl.load(tab_ptr + p * 4 + 2)
-    hi = tl.load(tab_ptr + p * 4 + 3)
-    part = tl.cdiv(tl.cdiv(hi - lo, S), BLOCK_M) * BLOCK_M
-    c0 = lo + s * part
-    c1 = tl.minimum(c0 + part, hi)
-    rows = row0 + tl.arange(0, BLOCK_N)
-    rv = rows < row1
+    s, row0, row1, c0, c1, rows, rv = _program_block(pid, S, tab_ptr, BLOCK_N, BLOCK_M)
     r2 = tl.load(r2_ptr)
     ta = tl.load(ta_ptr + rows, mask=rv, other=float("inf"))
     ma = tl.load(ma_ptr + rows, mask=rv, other=0.0)
@@ -531,11 +550,8 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
                                          BLOCK_N, BLOCK_M, BLOCK_K)
             cnt = tl.sum(hit.to(tl.int32), axis=1)
             if near_any:
-                cnt = tl.zeros([BLOCK_N], tl.int32)
-                for rr in range(0, BLOCK_N, EXACT_R):
-                    srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv, r2, D,
-                                                EXACT_R, BLOCK_M)
-                    cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
+                cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R,
+                                   BLOCK_N, BLOCK_M)
             run += cnt
             j = tl.minimum((m - c0) // BLOCK_M, 63)
             tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << j)
@@ -558,17 +574,7 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
     Same tiles, same products in the same order (tl.dot over the same K chunks), same
     decisions: counts and tmask equal _screen_pass's."""
     pid = tl.program_id(0)
-    p = pid // S
-    s = pid - p * S
-    row0 = tl.load(tab_ptr + p * 4)
-    row1 = tl.load(tab_ptr + p * 4 + 1)
-    lo = tl.load(tab_ptr + p * 4 + 2)
-    hi = tl.load(tab_ptr + p * 4 + 3)
-    part = tl.cdiv(tl.cdiv(hi - lo, S), BLOCK_M) * BLOCK_M
-    c0 = lo + s * part
-    c1 = tl.minimum(c0 + part, hi)
-    rows = row0 + tl.arange(0, BLOCK_N)
-    rv = rows < row1
+    s, row0, row1, c0, c1, rows, rv = _program_block(pid, S, tab_ptr, BLOCK_N, BLOCK_M)
     r2 = tl.load(r2_ptr)
     ta = tl.load(ta_ptr + rows, mask=rv, other=float("inf"))
     ma = tl.load(ma_ptr + rows, mask=rv, other=0.0)
@@ -618,11 +624,8 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
         if ((nmask >> t) & 1) != 0:
             cols = c0 + t * BLOCK_M + jj
             cv = cols < c1
-            cnt = tl.zeros([BLOCK_N], tl.int32)
-            for rr in range(0, BLOCK_N, EXACT_R):
-                srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv, r2, D,
-                                            EXACT_R, BLOCK_M)
-                cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
+            cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R, BLOCK_N,
+                               BLOCK_M)
             run += cnt
             tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << t)
     for m in range(c0 + 63 * BLOCK_M, c1, BLOCK_M):  # tiles 63 .. (bit 63)
@@ -633,11 +636,8 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
                                      BLOCK_N, BLOCK_M, BLOCK_K)
         cnt = tl.sum(hit.to(tl.int32), axis=1)
         if near_any:
-            cnt = tl.zeros([BLOCK_N], tl.int32)
-            for rr in range(0, BLOCK_N, EXACT_R):
-                srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv, r2, D,
-                                            EXACT_R, BLOCK_M)
-                cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
+            cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R, BLOCK_N,
+                               BLOCK_M)
         run += cnt
         tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << 63)
     tl.store(cnt_ptr + slot, run, mask=rv)
