@@ -56,6 +56,9 @@ def main(argv=None):
     p.add_argument("--k", type=int, default=32, help="target neighbours per A-node")
     p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
     p.add_argument("--profile", action="store_true", help="GPU time per kernel of each variant")
+    p.add_argument("--triton-tiles", nargs="*", default=[],
+                   help="extra Triton variants of the flat count pass, each "
+                        "BLOCK_N,BLOCK_M,num_warps,num_stages (e.g. 64,128,4,3)")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
     args = p.parse_args(argv)
     dev = torch.device("cuda")
@@ -93,6 +96,11 @@ def main(argv=None):
             variants.append((be, be, {}))
             # the count pass as one (tile, K chunk) loop (eswn_ops.triton.radius_edges)
             variants.append(("triton, flat count", be, {"flat_count": True}))
+            for spec in args.triton_tiles:
+                bn, bm, nw, ns = (int(v) for v in spec.split(","))
+                variants.append((f"triton, flat {bn}x{bm} w{nw} s{ns}", be,
+                                 dict(flat_count=True, block_n=bn, block_m=bm, num_warps=nw,
+                                      num_stages=ns)))
     for label, be, cfg in variants:
         fn = ours
         if cfg:

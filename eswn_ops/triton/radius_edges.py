@@ -563,7 +563,7 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
 def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr,
                        cnt_ptr, tmask_ptr, D, S, PREC: tl.constexpr, NATIVE: tl.constexpr,
                        EMU_TF32: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr,
-                       BLOCK_K: tl.constexpr, EXACT_R: tl.constexpr):
+                       BLOCK_K: tl.constexpr, EXACT_R: tl.constexpr, OFF32: tl.constexpr):
     """The count pass of ``_screen_pass`` (FILL=False, ALL=False) with its first 63 tiles as
     one loop over (tile, K chunk), so that Triton's pipeliner, which pipelines innermost loops
     only, keeps the next tile's first chunks in flight while a tile is classified (in
@@ -582,22 +582,33 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
     run = tl.zeros([BLOCK_N], tl.int32)
     tmask = (pid * 0).to(tl.int64)
     nmask = (pid * 0).to(tl.int64)
-    ntiles = tl.maximum(tl.cdiv(c1 - c0, BLOCK_M), 0)
+    ntiles = tl.where(row1 > row0, tl.maximum(tl.cdiv(c1 - c0, BLOCK_M), 0), 0)
     nflat = tl.minimum(ntiles, 63)
     KS = tl.cdiv(D, BLOCK_K)
     kk = tl.arange(0, BLOCK_K)
     jj = tl.arange(0, BLOCK_M)
+    # The loop's loads are masked on K only: a row or column outside the block reads a real
+    # one of the block (clamped index), whose ta / tb = +inf (loaded masked above and below)
+    # makes e = +inf there (no hit, not near; NaN from non-finite data: near, so the exact
+    # branch, with the real masks, decides). OFF32: element offsets fit int32 (host check).
+    rows_c = tl.minimum(rows, tl.maximum(row1 - 1, 0))
+    if OFF32:
+        a_off = (rows_c * D).to(tl.int32)[:, None] + kk[None, :]
+    else:
+        a_off = (rows_c * D)[:, None] + kk[None, :]
     acc = tl.zeros([BLOCK_N, BLOCK_M], tl.float32)
     for it in range(0, nflat * KS):
         t = it // KS
         k = (it - t * KS) * BLOCK_K
         cols = c0 + t * BLOCK_M + jj
-        cv = cols < c1
+        cols_c = tl.minimum(cols, c1 - 1)
+        if OFF32:
+            b_off = (cols_c * D).to(tl.int32)[None, :] + kk[:, None]
+        else:
+            b_off = (cols_c * D)[None, :] + kk[:, None]
         km = kk < D - k
-        a = tl.load(xa_ptr + rows[:, None] * D + (k + kk)[None, :],
-                    mask=rv[:, None] & km[None, :], other=0.0)
-        b = tl.load(xb_ptr + cols[None, :] * D + (k + kk)[:, None],
-                    mask=km[:, None] & cv[None, :], other=0.0)
+        a = tl.load(xa_ptr + (a_off + k), mask=km[None, :], other=0.0)
+        b = tl.load(xb_ptr + (b_off + k), mask=km[:, None], other=0.0)
         if NATIVE:
             acc = tl.dot(a, b, acc)
         else:
@@ -608,6 +619,7 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
                 b = (b.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
             acc = tl.dot(a, b, acc, input_precision=PREC)
         if k + BLOCK_K >= D:  # the tile's last chunk: classify it (as _screen_tile does)
+            cv = cols < c1
             tb = tl.load(tb_ptr + cols, mask=cv, other=float("inf"))
             mb = tl.load(mb_ptr + cols, mask=cv, other=0.0)
             e = (ta[:, None] + tb[None, :]) - 2.0 * acc
@@ -825,7 +837,8 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, host_ptrs):
             launcher(_screen_count_flat)[grid](
                 xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, D, S, PREC=prec,
                 NATIVE=native, EMU_TF32=bool(cfg["emulate_tf32"]), BLOCK_N=BN, BLOCK_M=BM,
-                BLOCK_K=BK, EXACT_R=min(cfg["exact_rows"], BN), num_warps=cfg["num_warps"],
+                BLOCK_K=BK, EXACT_R=min(cfg["exact_rows"], BN),
+                OFF32=max(NA, NB) * D < 2**31 - BK, num_warps=cfg["num_warps"],
                 num_stages=cfg["num_stages"])
         else:
             launcher(_screen_pass)[grid](
