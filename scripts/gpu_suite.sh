@@ -58,7 +58,7 @@ run_selfchecks() {
     local fc="$OUT/radius_fill.pt"
     timeout 60 python tests/cuda_radius_fill_check.py save "$fc" >> "$OUT/selfcheck.log" 2>&1 \
       || status=1
-    for evs in ESWN_RADIUS_FILL=warp ESWN_RADIUS_MASK_BYTES=0 ESWN_RADIUS_VARIANT=old; do
+    for evs in ESWN_RADIUS_FILL=block ESWN_RADIUS_MASK_BYTES=0 ESWN_RADIUS_VARIANT=old; do
       env $evs timeout 60 python tests/cuda_radius_fill_check.py compare "$fc" \
         >> "$OUT/selfcheck.log" 2>&1; rc=$?
       echo "radius fill check $evs: exit $rc ($(tail -1 "$OUT/selfcheck.log"))" | tee -a "$LOG"
@@ -191,6 +191,10 @@ fi
 if has bench && part radius; then
   say "bench: radius"
   timeout 240 python benchmarks/radius_gpu.py --profile --out "$J" 2>&1 | grep -v '^{' | tee -a "$LOG"
+  say "bench: radius, CUDA block fill (ESWN_RADIUS_FILL=block)"
+  mkdir -p "$J/radius_block"
+  ESWN_RADIUS_FILL=block timeout 120 python benchmarks/radius_gpu.py --backends compiled \
+    --profile --out "$J/radius_block" 2>&1 | grep -v '^{' | tee -a "$LOG"
   say "bench: radius, CUDA v1 kernels (ESWN_RADIUS_VARIANT=old)"
   mkdir -p "$J/radius_old"
   ESWN_RADIUS_VARIANT=old timeout 120 python benchmarks/radius_gpu.py --backends compiled \

@@ -2,14 +2,14 @@
 
 The float path has four ways of writing an edge's distance, each meant to give the canonical
 warp_d2 value bit for bit (csrc/cuda/radius_edges.cuh): the bitmask fill (the default for rows
-within ESWN_RADIUS_MASK_BYTES; radius_mask_fill_block_kernel, B rows staged in shared memory,
-for 16-byte rows of D <= 256, else radius_mask_fill_kernel, which ESWN_RADIUS_FILL=warp
-selects everywhere), the screen's FILL pass (lane_d2, every row with ESWN_RADIUS_MASK_BYTES=0)
+within ESWN_RADIUS_MASK_BYTES: radius_mask_fill_kernel, or with ESWN_RADIUS_FILL=block
+radius_mask_fill_block_kernel, B rows staged in shared memory, for 16-byte rows of D <= 256),
+the screen's FILL pass (lane_d2, every row with ESWN_RADIUS_MASK_BYTES=0)
 and the v1 kernels (warp_d2, ESWN_RADIUS_VARIANT=old). These settings are read once per
 process, so this runs in steps:
 
     python tests/cuda_radius_fill_check.py save OUT.pt
-    ESWN_RADIUS_FILL=warp python tests/cuda_radius_fill_check.py compare OUT.pt
+    ESWN_RADIUS_FILL=block python tests/cuda_radius_fill_check.py compare OUT.pt
     ESWN_RADIUS_MASK_BYTES=0 python tests/cuda_radius_fill_check.py compare OUT.pt
     ESWN_RADIUS_VARIANT=old python tests/cuda_radius_fill_check.py compare OUT.pt
 

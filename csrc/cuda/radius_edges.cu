@@ -298,11 +298,13 @@ void radius_impl(const at::Tensor& xa, const at::Tensor& xb, const std::vector<i
 //   ESWN_RADIUS_VARIANT     "new" (default) or "old" (the WMMA count + fill kernels)
 //   ESWN_RADIUS_MASK_BYTES  bitmask budget of the new variant in bytes (default 32 MiB);
 //                           rows past it are recomputed by a second screen, 0 = always
-//   ESWN_RADIUS_FILL        "block" (default: radius_mask_fill_block_kernel where it applies,
-//                           VEC4 rows of D <= 256) or "warp" (radius_mask_fill_kernel always)
+//   ESWN_RADIUS_FILL        "warp" (default: radius_mask_fill_kernel, the fill measured on the
+//                           card) or "block" (radius_mask_fill_block_kernel where it applies,
+//                           VEC4 rows of D <= 256; not yet run on a card, so opt-in until it
+//                           has passed tests/cuda_radius_fill_check.py and memcheck there)
 struct RadiusOptions {
   bool use_old = false;
-  bool warp_fill = false;
+  bool block_fill = false;
   int64_t mask_bytes = int64_t{32} << 20;
   std::string error;
 };
@@ -321,7 +323,7 @@ const RadiusOptions& radius_options() {
         o.error = std::string(name) + " must be '" + dflt + "' or '" + alt + "', got '" + s + "'";
     };
     choice("ESWN_RADIUS_VARIANT", "new", "old", o.use_old);
-    choice("ESWN_RADIUS_FILL", "block", "warp", o.warp_fill);
+    choice("ESWN_RADIUS_FILL", "warp", "block", o.block_fill);
     const EnvCount mask = env_count("ESWN_RADIUS_MASK_BYTES");  // empty reads as unset
     if (!mask.ok)
       o.error = "ESWN_RADIUS_MASK_BYTES must be a byte count >= 0, got '" + mask.text + "'";
@@ -459,7 +461,7 @@ void radius_screen_float(const at::Tensor& xa, const at::Tensor& xb,
   if (total == 0) return;
 
   if (n_cov > 0) {
-    if (vec4 && D <= 32 * kMFK && !radius_options().warp_fill) {
+    if (vec4 && D <= 32 * kMFK && radius_options().block_fill) {
       allow_dynamic_smem(radius_mask_fill_block_kernel, kMBSmem);
       radius_mask_fill_block_kernel<<<grid_for(n_cov, kMFWarps), kMFWarps * 32, kMBSmem,
                                       stream>>>(

@@ -785,7 +785,7 @@ __global__ void __launch_bounds__(kMFWarps * 32, 2)
   }
 }
 
-// ---- bitmask fill, block variant (VEC4, D <= 32 kMFK; the default there) ------------------
+// ---- bitmask fill, block variant (VEC4, D <= 32 kMFK; ESWN_RADIUS_FILL=block) ---------------
 //
 // Why: radius_mask_fill_kernel's warps each read their own hits' B rows from L2. On the
 // benchmark's clustered data the 8 rows of a block hit nearly the same ~32 B rows, but the 8
