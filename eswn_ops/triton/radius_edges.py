@@ -375,6 +375,20 @@ def _row_terms(x_ptr, t_ptr, m_ptr, bad_ptr, N, D, SUB, K, C,
 
 
 @triton.jit
+def _dot_step(a, b, acc, PREC: tl.constexpr, NATIVE: tl.constexpr, EMU_TF32: tl.constexpr):
+    """acc + a @ b for one K chunk of the screen (both count passes and the fill)."""
+    if NATIVE:  # fp16 / bf16 MMA, exact products
+        return tl.dot(a, b, acc)
+    else:  # fp32 (or bf16 under the interpreter, whose bf16 dot is broken: exact in TF32)
+        a = a.to(tl.float32)
+        b = b.to(tl.float32)
+        if EMU_TF32:  # tests: TF32 truncation of the operands (keep 10 mantissa bits)
+            a = (a.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
+            b = (b.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
+        return tl.dot(a, b, acc, input_precision=PREC)
+
+
+@triton.jit
 def _screen_dot(xa_ptr, xb_ptr, rows, rv, cols, cv, D, PREC: tl.constexpr,
                 NATIVE: tl.constexpr, EMU_TF32: tl.constexpr, BLOCK_N: tl.constexpr,
                 BLOCK_M: tl.constexpr, BLOCK_K: tl.constexpr):
@@ -388,18 +402,21 @@ def _screen_dot(xa_ptr, xb_ptr, rows, rv, cols, cv, D, PREC: tl.constexpr,
         km = kk < D - k
         a = tl.load(a_ptrs, mask=rv[:, None] & km[None, :], other=0.0)
         b = tl.load(b_ptrs, mask=km[:, None] & cv[None, :], other=0.0)
-        if NATIVE:  # fp16 / bf16 MMA, exact products
-            acc = tl.dot(a, b, acc)
-        else:  # fp32 (or bf16 under the interpreter, whose bf16 dot is broken: exact in TF32)
-            a = a.to(tl.float32)
-            b = b.to(tl.float32)
-            if EMU_TF32:  # tests: TF32 truncation of the operands (keep 10 mantissa bits)
-                a = (a.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
-                b = (b.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
-            acc = tl.dot(a, b, acc, input_precision=PREC)
+        acc = _dot_step(a, b, acc, PREC, NATIVE, EMU_TF32)
         a_ptrs += BLOCK_K
         b_ptrs += BLOCK_K
     return acc
+
+
+@triton.jit
+def _classify(acc, tb_ptr, mb_ptr, ta, ma, cols, cv):
+    """(hit, near_any) of a tile from its products acc (see _screen_tile)."""
+    tb = tl.load(tb_ptr + cols, mask=cv, other=float("inf"))
+    mb = tl.load(mb_ptr + cols, mask=cv, other=0.0)
+    e = (ta[:, None] + tb[None, :]) - 2.0 * acc
+    hit = e <= 0.0
+    near = ~(tl.abs(e) > (ma[:, None] + mb[None, :]))
+    return hit, tl.max(tl.max(near.to(tl.int32), axis=1), axis=0) > 0
 
 
 @triton.jit
@@ -419,12 +436,7 @@ def _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, cols, cv, D,
     else:
         acc = _screen_dot(xa_ptr, xb_ptr, rows, rv, cols, cv, D, PREC, NATIVE, EMU_TF32,
                           BLOCK_N, BLOCK_M, BLOCK_K)
-        tb = tl.load(tb_ptr + cols, mask=cv, other=float("inf"))
-        mb = tl.load(mb_ptr + cols, mask=cv, other=0.0)
-        e = (ta[:, None] + tb[None, :]) - 2.0 * acc
-        hit = e <= 0.0
-        near = ~(tl.abs(e) > (ma[:, None] + mb[None, :]))
-        near_any = tl.max(tl.max(near.to(tl.int32), axis=1), axis=0) > 0
+        hit, near_any = _classify(acc, tb_ptr, mb_ptr, ta, ma, cols, cv)
     return hit, near_any
 
 
@@ -483,6 +495,15 @@ def _program_block(pid, S, tab_ptr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr
 
 
 @triton.jit
+def _block_terms(r2_ptr, ta_ptr, ma_ptr, rows, rv, S, s):
+    """(r2, ta, ma, slot) of the block's rows: ta = +inf, ma = 0 outside the block (what
+    _screen_tile relies on); slot = the (row, part) index of cnt / incl."""
+    ta = tl.load(ta_ptr + rows, mask=rv, other=float("inf"))
+    ma = tl.load(ma_ptr + rows, mask=rv, other=0.0)
+    return tl.load(r2_ptr), ta, ma, rows * S + s
+
+
+@triton.jit
 def _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R: tl.constexpr,
                  BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr):
     """Hits per row of the block in one tile, decided by the exact branch."""
@@ -492,6 +513,30 @@ def _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R: tl.conste
                                     EXACT_R, BLOCK_M)
         cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
     return cnt
+
+
+@triton.jit
+def _count_tiles(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, row0, row1, m0, c0, c1, r2,
+                 D, run, tmask, ALL: tl.constexpr, PREC: tl.constexpr, NATIVE: tl.constexpr,
+                 EMU_TF32: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr,
+                 BLOCK_K: tl.constexpr, EXACT_R: tl.constexpr):
+    """The count pass over the part's tiles from column m0 on, one tile at a time: adds each
+    row's hits to run and sets tile j's bit min(j, 63) of tmask when it has any (j counted
+    from c0); a tile with a near element is counted by the exact branch."""
+    for m in range(m0, c1, BLOCK_M):
+        cols = m + tl.arange(0, BLOCK_M)
+        cv = cols < c1
+        hit, near_any = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma,
+                                     cols, cv, D, ALL, PREC, NATIVE, EMU_TF32,
+                                     BLOCK_N, BLOCK_M, BLOCK_K)
+        cnt = tl.sum(hit.to(tl.int32), axis=1)
+        if near_any:
+            cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R,
+                               BLOCK_N, BLOCK_M)
+        run += cnt
+        j = tl.minimum((m - c0) // BLOCK_M, 63)
+        tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << j)
+    return run, tmask
 
 
 @triton.jit
@@ -508,10 +553,7 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
     hit counts into fcnt). The exact branch works on EXACT_R rows at a time (registers)."""
     pid = tl.program_id(0)
     s, row0, row1, c0, c1, rows, rv = _program_block(pid, S, tab_ptr, BLOCK_N, BLOCK_M)
-    r2 = tl.load(r2_ptr)
-    ta = tl.load(ta_ptr + rows, mask=rv, other=float("inf"))
-    ma = tl.load(ma_ptr + rows, mask=rv, other=0.0)
-    slot = rows * S + s
+    r2, ta, ma, slot = _block_terms(r2_ptr, ta_ptr, ma_ptr, rows, rv, S, s)
     run = tl.zeros([BLOCK_N], tl.int32)
     if FILL:
         tmask = tl.load(tmask_ptr + pid)
@@ -541,20 +583,9 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
         if CHECK:  # debugging: the hits the fill found per (row, part)
             tl.store(fcnt_ptr + slot, run, mask=rv)
     else:
-        tmask = (pid * 0).to(tl.int64)
-        for m in range(c0, c1, BLOCK_M):
-            cols = m + tl.arange(0, BLOCK_M)
-            cv = cols < c1
-            hit, near_any = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma,
-                                         cols, cv, D, ALL, PREC, NATIVE, EMU_TF32,
-                                         BLOCK_N, BLOCK_M, BLOCK_K)
-            cnt = tl.sum(hit.to(tl.int32), axis=1)
-            if near_any:
-                cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R,
-                                   BLOCK_N, BLOCK_M)
-            run += cnt
-            j = tl.minimum((m - c0) // BLOCK_M, 63)
-            tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << j)
+        run, tmask = _count_tiles(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, row0,
+                                  row1, c0, c0, c1, r2, D, run, (pid * 0).to(tl.int64), ALL,
+                                  PREC, NATIVE, EMU_TF32, BLOCK_N, BLOCK_M, BLOCK_K, EXACT_R)
         tl.store(cnt_ptr + slot, run, mask=rv)
         tl.store(tmask_ptr + pid, tmask)
 
@@ -575,10 +606,7 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
     decisions: counts and tmask equal _screen_pass's."""
     pid = tl.program_id(0)
     s, row0, row1, c0, c1, rows, rv = _program_block(pid, S, tab_ptr, BLOCK_N, BLOCK_M)
-    r2 = tl.load(r2_ptr)
-    ta = tl.load(ta_ptr + rows, mask=rv, other=float("inf"))
-    ma = tl.load(ma_ptr + rows, mask=rv, other=0.0)
-    slot = rows * S + s
+    r2, ta, ma, slot = _block_terms(r2_ptr, ta_ptr, ma_ptr, rows, rv, S, s)
     run = tl.zeros([BLOCK_N], tl.int32)
     tmask = (pid * 0).to(tl.int64)
     nmask = (pid * 0).to(tl.int64)
@@ -609,23 +637,9 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
         km = kk < D - k
         a = tl.load(xa_ptr + (a_off + k), mask=km[None, :], other=0.0)
         b = tl.load(xb_ptr + (b_off + k), mask=km[:, None], other=0.0)
-        if NATIVE:
-            acc = tl.dot(a, b, acc)
-        else:
-            a = a.to(tl.float32)
-            b = b.to(tl.float32)
-            if EMU_TF32:
-                a = (a.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
-                b = (b.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
-            acc = tl.dot(a, b, acc, input_precision=PREC)
+        acc = _dot_step(a, b, acc, PREC, NATIVE, EMU_TF32)
         if k + BLOCK_K >= D:  # the tile's last chunk: classify it (as _screen_tile does)
-            cv = cols < c1
-            tb = tl.load(tb_ptr + cols, mask=cv, other=float("inf"))
-            mb = tl.load(mb_ptr + cols, mask=cv, other=0.0)
-            e = (ta[:, None] + tb[None, :]) - 2.0 * acc
-            hit = e <= 0.0
-            near = ~(tl.abs(e) > (ma[:, None] + mb[None, :]))
-            near_any = tl.max(tl.max(near.to(tl.int32), axis=1), axis=0) > 0
+            hit, near_any = _classify(acc, tb_ptr, mb_ptr, ta, ma, cols, cols < c1)
             cnt = tl.where(near_any, 0, tl.sum(hit.to(tl.int32), axis=1))
             run += cnt
             bit = (pid * 0 + 1).to(tl.int64) << t.to(tl.int64)
@@ -640,18 +654,10 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
                                BLOCK_M)
             run += cnt
             tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << t)
-    for m in range(c0 + 63 * BLOCK_M, c1, BLOCK_M):  # tiles 63 .. (bit 63)
-        cols = m + jj
-        cv = cols < c1
-        hit, near_any = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma,
-                                     cols, cv, D, False, PREC, NATIVE, EMU_TF32,
-                                     BLOCK_N, BLOCK_M, BLOCK_K)
-        cnt = tl.sum(hit.to(tl.int32), axis=1)
-        if near_any:
-            cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R, BLOCK_N,
-                               BLOCK_M)
-        run += cnt
-        tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << 63)
+    # tiles 63 .. (they share bit 63): the per-tile code of _screen_pass
+    run, tmask = _count_tiles(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, row0, row1,
+                              c0 + 63 * BLOCK_M, c0, c1, r2, D, run, tmask, False, PREC,
+                              NATIVE, EMU_TF32, BLOCK_N, BLOCK_M, BLOCK_K, EXACT_R)
     tl.store(cnt_ptr + slot, run, mask=rv)
     tl.store(tmask_ptr + pid, tmask)
 
