@@ -147,6 +147,7 @@ import math
 import struct
 from typing import Tuple
 
+import numpy as np
 import torch
 import triton
 import triton.language as tl
@@ -691,14 +692,17 @@ def _row_dist(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, NB,
 
 
 def _host_offsets(ptr_a: Tensor, ptr_b: Tensor, NA: int, NB: int):
-    """ptr_a / ptr_b on the host (int64, one read for both, as the CUDA op reads them), checked
-    there by the public wrapper's value checks (first 0, non-decreasing, last = the row count),
-    whatever the caller trusts."""
+    """ptr_a / ptr_b on the host as int64 numpy arrays (one read for both, as the CUDA op
+    reads them), checked there with the public wrapper's value checks (first 0,
+    non-decreasing, last = the row count), whatever the caller trusts. numpy, not torch:
+    each torch op on a small CPU tensor costs ~3-10 us of dispatch, and this path (with the
+    block table below) runs while the GPU waits for the count pass."""
     n = ptr_a.numel()
-    h = torch.cat([ptr_a.to(torch.int64), ptr_b.to(torch.int64)]).cpu()
+    h = torch.cat([ptr_a.to(torch.int64), ptr_b.to(torch.int64)]).cpu().numpy()
     pa, pb = h[:n], h[n:]
-    V.ptr_values(pa, NA, "ptr_a", "xa")
-    V.ptr_values(pb, NB, "ptr_b", "xb")
+    for p, rows, name, rows_name in ((pa, NA, "ptr_a", "xa"), (pb, NB, "ptr_b", "xb")):
+        if p[0] != 0 or p[-1] != rows or (n > 1 and bool((p[1:] < p[:-1]).any())):
+            V.ptr_values(torch.from_numpy(p), rows, name, rows_name)  # raises, with the message
     return pa, pb
 
 
@@ -766,26 +770,26 @@ def _use_screen(dtype: torch.dtype, k: int) -> bool:
     return bool(CONFIG["screen"]) and k < 0 and dtype != torch.float64
 
 
-def _block_table(ptr_a: Tensor, ptr_b: Tensor, NA: int, NB: int, BN: int):
+def _block_table(ptr_a: np.ndarray, ptr_b: np.ndarray, NA: int, NB: int, BN: int):
     """(G, 4) int64 [row0, row1, lo, hi] of the row blocks (pair-aligned, BN rows at most;
-    G = cdiv(NA, BN) + B is a host bound, blocks past the real count are empty). Bad ptrs are
-    clamped into range (they are rejected upstream; here they must only never address
-    memory out of bounds)."""
-    dev = ptr_a.device
-    B = ptr_a.numel() - 1
-    pa = torch.cummax(ptr_a.to(torch.int64).clamp(0, NA), 0).values
-    pb = torch.cummax(ptr_b.to(torch.int64).clamp(0, NB), 0).values
-    nrow = pa[1:] - pa[:-1]
-    nblk = torch.where(pb[1:] > pb[:-1], (nrow + BN - 1) // BN, torch.zeros_like(nrow))
-    cum = torch.cumsum(nblk, 0)
+    row1 = the pair's last row + 1, lo / hi = its B range; G = cdiv(NA, BN) + B is a host bound,
+    the rows past the real blocks are all 0: empty, no columns), from the host offsets, in
+    numpy (~12 small ops, ~20 us, against ~300 us for the same in torch ops on CPU tensors).
+    The offsets are the ones _host_offsets has checked (0 first, non-decreasing, the row
+    count last), so every block lies inside xa and its columns inside xb."""
+    B = ptr_a.shape[0] - 1
+    pa, pb = ptr_a, ptr_b
+    nblk = np.where(pb[1:] > pb[:-1], (pa[1:] - pa[:-1] + BN - 1) // BN, 0)
     G = cdiv(NA, BN) + B
-    p = torch.arange(G, device=dev, dtype=torch.int64)
-    pair = torch.searchsorted(cum, p, right=True)
-    valid = pair < B
-    pc = pair.clamp(max=B - 1)
-    row0 = pa[pc] + (p - (cum[pc] - nblk[pc])) * BN
-    row1 = torch.where(valid, pa[pc + 1], row0)
-    return torch.stack([row0, row1, pb[pc], pb[pc + 1]], 1).contiguous(), G
+    pair = np.repeat(np.arange(B), nblk)  # the pair of each real block (sum(nblk) <= G)
+    n = pair.shape[0]
+    within = np.arange(n) - (np.cumsum(nblk) - nblk)[pair]
+    tab = np.zeros((G, 4), np.int64)
+    tab[:n, 0] = pa[pair] + within * BN
+    tab[:n, 1] = pa[pair + 1]
+    tab[:n, 2] = pb[pair]
+    tab[:n, 3] = pb[pair + 1]
+    return torch.from_numpy(tab), G
 
 
 def _row_terms_of(x: Tensor, sub: float, k: float, c: float):
@@ -800,7 +804,7 @@ def _row_terms_of(x: Tensor, sub: float, k: float, c: float):
     return t, m, bad
 
 
-def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, host_ptrs):
+def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
     dev = xa.device
     NA, D = xa.shape
     NB = xb.shape[0]
@@ -808,6 +812,7 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, host_ptrs):
     cfg = CONFIG
     launch = NA > 0 and NB > 0 and B > 0
     if not launch:
+        _host_offsets(ptr_a, ptr_b, NA, NB)  # their value checks
         flags = [(~torch.isfinite(xa)).any().to(torch.int64),
                  (~torch.isfinite(xb)).any().to(torch.int64),
                  torch.zeros((), dtype=torch.int64, device=dev)]
@@ -823,15 +828,16 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, host_ptrs):
         ta, ma, bad_a = _row_terms_of(xa, 0.0 if every else r2h, K0, C)
         tb, mb, bad_b = _row_terms_of(xb, 0.0, 0.0, C)
         r2 = torch.full((1,), r2h, dtype=torch.float32, device=dev)  # r*r > FLT_MAX: inf
-        # the block table from the host copy: ~20 tiny ops on the CPU and one copy, instead of
-        # ~20 kernel launches that the GPU would wait for before the count pass
-        tab, G = _block_table(*host_ptrs, NA, NB, BN)
+        S = max(1, min(int(cfg["max_parts"]), cdiv(cdiv(NB, B), int(cfg["chunk_m"]))))
+        counts = torch.zeros(NA * S, dtype=torch.int32, device=dev)
+        # The offsets' host read (and their checks) only now: it waits for the row terms,
+        # which keep the GPU busy meanwhile. The block table from that host copy: ~12 numpy
+        # ops and one copy, instead of ~20 kernel launches the count pass would wait for.
+        tab, G = _block_table(*_host_offsets(ptr_a, ptr_b, NA, NB), NA, NB, BN)
         if dev.type == "cuda":
             tab = tab.pin_memory().to(dev, non_blocking=True)
         else:
             tab = tab.to(dev)
-        S = max(1, min(int(cfg["max_parts"]), cdiv(cdiv(NB, B), int(cfg["chunk_m"]))))
-        counts = torch.zeros(NA * S, dtype=torch.int32, device=dev)
         tmask = torch.empty(G * S, dtype=torch.int64, device=dev)
         check = bool(cfg["check_fill"])
         kw = dict(ALL=every, PREC=prec, NATIVE=native, EMU_TF32=bool(cfg["emulate_tf32"]),
@@ -933,9 +939,9 @@ def _radius_op(xa: Tensor, xb: Tensor, ptr_a: Tensor, ptr_b: Tensor, r: float,
     k = int(max_neighbors) if max_neighbors is not None and max_neighbors >= 0 else -1
     xa = xa.contiguous()
     xb = xb.contiguous()
-    host_ptrs = _host_offsets(ptr_a, ptr_b, xa.shape[0], xb.shape[0])
-    if _use_screen(xa.dtype, k):
-        return _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges, host_ptrs)
+    if _use_screen(xa.dtype, k):  # reads and checks the offsets after its first launches
+        return _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges)
+    _host_offsets(ptr_a, ptr_b, xa.shape[0], xb.shape[0])  # their value checks
     return _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges)
 
 
