@@ -63,20 +63,25 @@ def peak_extra(fn):
     return out, torch.cuda.max_memory_allocated() - base
 
 
-def kernel_times(fn, runs=3):
+def kernel_times(fn, runs=3, trace=None):
     """{kernel name: GPU microseconds per call of fn} from torch.profiler over ``runs`` calls
     (after one warm-up call), and the wall milliseconds per call measured around them. A
-    kernel-sum well below the wall time means host work or a host sync between kernels."""
+    kernel-sum well below the wall time means host work or a host sync between kernels.
+    ``trace``: also record the host ops and write the chrome trace there (for
+    benchmarks/trace_gaps.py)."""
     from torch.profiler import ProfilerActivity, profile
 
     fn()
     torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+    acts = [ProfilerActivity.CUDA] + ([ProfilerActivity.CPU] if trace else [])
+    with profile(activities=acts) as prof:
         t0 = time.perf_counter()
         for _ in range(runs):
             fn()
         torch.cuda.synchronize()
         wall_ms = (time.perf_counter() - t0) / runs * 1e3
+    if trace:
+        prof.export_chrome_trace(trace)
     out = {}
     for ev in prof.key_averages():  # kernels (and memcpy / memset) carry the device time
         t = getattr(ev, "self_device_time_total", None)

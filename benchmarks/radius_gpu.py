@@ -128,11 +128,14 @@ def main(argv=None):
               f"{r_['peak_bytes'] / 2**20:>10.1f} {r_['peak_over_output']:>9.2f} "
               f"{r_['speedup_vs_cdist']:>7.2f}x")
     if args.profile:  # after the table: a profiler failure must not cost the timings above
+        os.makedirs(args.out, exist_ok=True)
         for r_ in rows:
             be, fn = runs[r_["variant"]]
             try:
+                # the package's variants with their host ops, for where the GPU waits
+                trace = None if be is None else os.path.join(args.out, "radius_trace.json")
                 with eswn_ops.backend(be) if be else contextlib.nullcontext():
-                    kt, wall = kernel_times(fn)
+                    kt, wall = kernel_times(fn, trace=trace)
             except Exception as exc:  # pragma: no cover - profiler trouble on the card
                 print(f"\n--- {r_['variant']}: profile failed: {type(exc).__name__}: {exc}")
                 continue
@@ -141,6 +144,11 @@ def main(argv=None):
                   f"in {wall:.3f} ms wall per call")
             for name, us in sorted(kt.items(), key=lambda kv: -kv[1])[:10]:
                 print(f"  {us:>9.1f} us  {name[:90]}")
+            if trace:  # three calls in the timeline: the figures are for all three
+                from benchmarks.trace_gaps import report
+
+                print(report(trace, rows=8))
+                os.remove(trace)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "radius_gpu.json"), "w") as fh:
         json.dump(dict(meta=m, r=r, rows=rows), fh, indent=1)

@@ -53,6 +53,11 @@ def profile(model, step, label, fa, fb, rows=12, out=None):
         with open(path, "rb") as src, gzip.open(path + ".gz", "wb") as dst:
             shutil.copyfileobj(src, dst)
         os.remove(path)
+        # where the GPU waits for the host in that timeline (benchmarks/trace_gaps.py)
+        from benchmarks.trace_gaps import report
+
+        print(f"\n--- GPU idle by host op: {label}")
+        print(report(path + ".gz", rows=15))
     print(f"\n--- profile: {label} (by GPU time)")
     ka = p.key_averages()
     print(ka.table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=60))
