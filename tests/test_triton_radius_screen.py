@@ -265,3 +265,15 @@ def test_margin_constants():
     assert RE._margin_consts(D, torch.float32, "tf32", 0.35, 0.0) == (0.0, 0.0)
     # unit vectors: ~8.3e-3 in d2 (the docstring's number)
     assert abs((k_tf + 2 * c_tf) - 8.3e-3) < 2e-4
+
+
+def test_block_table_rows():
+    """The host-built table: BN-row blocks per pair, none for a pair without A or B rows, the
+    padding rows past the real blocks empty with no columns (a program there does nothing)."""
+    import numpy as np
+
+    pa = np.array([0, 5, 5, 9, 11], np.int64)  # pair 1 has no A rows
+    pb = np.array([0, 3, 7, 7, 12], np.int64)  # pair 2 has no B rows
+    tab, G = RE._block_table(pa, pb, 11, 12, 4)
+    assert G == 3 + 4 and tuple(tab.shape) == (G, 4) and tab.dtype == torch.int64
+    assert tab.tolist() == [[0, 5, 0, 3], [4, 5, 0, 3], [9, 11, 7, 12]] + [[0, 0, 0, 0]] * 4
