@@ -63,27 +63,51 @@ def peak_extra(fn):
     return out, torch.cuda.max_memory_allocated() - base
 
 
+def profiled_calls(fn, runs, activities, sync, trace=None):
+    """(key averages, wall ms per call): ``runs`` calls of fn recorded by torch.profiler, after one
+    warm-up call made under the profiler but not recorded (a schedule's warm-up step), so that
+    the profiler's start-up cost (CUPTI's first activity buffers: ~0.5-0.7 ms on the H100
+    host of 2026-12-24, charged to whichever op ran first) stays out of the figures and the
+    timeline. ``trace``: the chrome trace of the recorded calls is written there."""
+    from torch.profiler import profile, schedule
+
+    got = []
+
+    def ready(p):  # the results live until the next cycle: take them here
+        got.append(p.key_averages())
+        if trace:
+            p.export_chrome_trace(trace)
+
+    with profile(activities=activities, schedule=schedule(wait=0, warmup=1, active=runs),
+                 on_trace_ready=ready) as prof:
+        fn()
+        sync()
+        prof.step()
+        t0 = time.perf_counter()
+        for i in range(runs):
+            fn()
+            if i < runs - 1:
+                prof.step()
+        sync()
+        wall_ms = (time.perf_counter() - t0) / runs * 1e3
+        prof.step()  # ends the active steps: ready() takes their results
+    return got[0], wall_ms
+
+
 def kernel_times(fn, runs=3, trace=None):
     """{kernel name: GPU microseconds per call of fn} from torch.profiler over ``runs`` calls
-    (after one warm-up call), and the wall milliseconds per call measured around them. A
-    kernel-sum well below the wall time means host work or a host sync between kernels.
-    ``trace``: also record the host ops and write the chrome trace there (for
-    benchmarks/trace_gaps.py)."""
-    from torch.profiler import ProfilerActivity, profile
+    (after a warm-up call, one more under the profiler: profiled_calls), and the wall
+    milliseconds per call measured around them. A kernel-sum well below the wall time means
+    host work or a host sync between kernels. ``trace``: also record the host ops and write
+    the chrome trace there (for benchmarks/trace_gaps.py)."""
+    from torch.profiler import ProfilerActivity
 
     fn()
     torch.cuda.synchronize()
     acts = [ProfilerActivity.CUDA] + ([ProfilerActivity.CPU] if trace else [])
-    with profile(activities=acts) as prof:
-        t0 = time.perf_counter()
-        for _ in range(runs):
-            fn()
-        torch.cuda.synchronize()
-        wall_ms = (time.perf_counter() - t0) / runs * 1e3
-    if trace:
-        prof.export_chrome_trace(trace)
+    averages, wall_ms = profiled_calls(fn, runs, acts, torch.cuda.synchronize, trace)
     out = {}
-    for ev in prof.key_averages():  # kernels (and memcpy / memset) carry the device time
+    for ev in averages:  # kernels (and memcpy / memset) carry the device time
         t = getattr(ev, "self_device_time_total", None)
         if t is None:
             t = getattr(ev, "self_cuda_time_total", 0.0)

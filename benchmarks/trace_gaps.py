@@ -113,7 +113,9 @@ def _slices(events: List[dict]):
 def analyse(events: List[dict]):
     """(window, idle total, {thread: (exclusive {name: us}, top-level {name: us})}, no-op us)."""
     dev = [e for e in events if e.get("ph") == "X" and e.get("cat") in DEVICE_CATS]
-    host = [e for e in events if e.get("ph") == "X" and e.get("cat") in HOST_CATS]
+    # a profiler schedule's step markers (ProfilerStep#N) span whole steps: not host work
+    host = [e for e in events if e.get("ph") == "X" and e.get("cat") in HOST_CATS
+            and not str(e.get("name", "")).startswith("ProfilerStep#")]
     timed = [e for e in events if e.get("ph") == "X" and "dur" in e]
     if not timed:
         return (0.0, 0.0), 0.0, {}, 0.0

@@ -40,16 +40,20 @@ def clustered_features(B, N, C, split, k, seed=0):
 
 
 def profile(model, step, label, fa, fb, rows=12, out=None):
-    from torch.profiler import ProfilerActivity, profile as prof
+    from torch.profiler import ProfilerActivity
 
-    with prof(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as p:
-        step()
-        torch.cuda.synchronize()
+    from benchmarks._timing import profiled_calls
+
+    path = None
     if out:  # the timeline (where the GPU waits on the host), gzipped chrome trace
         os.makedirs(out, exist_ok=True)
         slug = "".join(c if c.isalnum() else "_" for c in label).strip("_")
         path = os.path.join(out, f"trace_{slug}.json")
-        p.export_chrome_trace(path)
+    # one step, after a warm-up step under the profiler that it does not record (its start-up
+    # cost would otherwise land on the step's first op)
+    ka, _ = profiled_calls(step, 1, [ProfilerActivity.CPU, ProfilerActivity.CUDA],
+                           torch.cuda.synchronize, path)
+    if path:
         with open(path, "rb") as src, gzip.open(path + ".gz", "wb") as dst:
             shutil.copyfileobj(src, dst)
         os.remove(path)
@@ -59,7 +63,6 @@ def profile(model, step, label, fa, fb, rows=12, out=None):
         print(f"\n--- GPU idle by host op: {label}")
         print(report(path + ".gz", rows=15))
     print(f"\n--- profile: {label} (by GPU time)")
-    ka = p.key_averages()
     print(ka.table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=60))
     print(f"--- profile: {label} (by CPU self time)")
     print(ka.table(sort_by="self_cpu_time_total", row_limit=rows, max_name_column_width=60))

@@ -61,3 +61,32 @@ def test_real_trace_without_kernels_is_all_idle(tmp_path):
     for excl, top in result.values():
         assert sum(excl.values()) == pytest.approx(sum(top.values()))
         assert sum(excl.values()) <= idle + 1e-6
+
+
+def test_profiled_calls_record_the_calls_after_the_warm_up(tmp_path):
+    """benchmarks/_timing.profiled_calls: the warm-up call stays out of the tables and the
+    trace (where the profiler's start-up cost lands); the recorded calls are all in."""
+    from torch.profiler import ProfilerActivity, record_function
+
+    from benchmarks._timing import profiled_calls
+
+    n = [0]
+
+    def fn():
+        n[0] += 1
+        with record_function(f"call {n[0]}"):
+            torch.randn(32, 32) @ torch.randn(32, 32)
+
+    path = os.path.join(tmp_path, "t.json")
+    averages, wall = profiled_calls(fn, 3, [ProfilerActivity.CPU], lambda: None, path)
+    names = {e.key for e in averages}
+    assert {"call 2", "call 3", "call 4"} <= names and "call 1" not in names
+    traced = {e["name"] for e in T.load(path) if e.get("cat") == "user_annotation"}
+    assert traced - {"ProfilerStep#1", "ProfilerStep#2", "ProfilerStep#3"} == {
+        "call 2", "call 3", "call 4"}
+    # trace_gaps leaves the step markers out: the calls are the outermost ops
+    (_, _, result, _) = T.analyse(T.load(path))
+    tops = set().union(*(top for _, top in result.values()))
+    assert {"call 2", "call 3", "call 4"} <= tops
+    assert not any(n.startswith("ProfilerStep#") for n in tops)
+    assert wall > 0
