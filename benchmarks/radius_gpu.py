@@ -94,8 +94,11 @@ def main(argv=None):
             variants.append((be, be, {}))
         if be == "triton" and eswn_ops.triton_available():
             variants.append((be, be, {}))
-            # the count pass as one (tile, K chunk) loop (eswn_ops.triton.radius_edges)
-            variants.append(("triton, flat count", be, {"flat_count": True}))
+            # the default before 2026-12-24: the count pass tile by tile, 128 x 128 at 8 warps
+            # (the default now: one (tile, K chunk) loop at 64 x 64, 4 warps)
+            variants.append(("triton, per-tile count 128x128 w8", be,
+                             dict(flat_count=False, block_n=128, block_m=128, num_warps=8,
+                                  num_stages=3)))
             for spec in args.triton_tiles:
                 bn, bm, nw, ns = (int(v) for v in spec.split(","))
                 variants.append((f"triton, flat {bn}x{bm} w{nw} s{ns}", be,

@@ -298,10 +298,11 @@ void radius_impl(const at::Tensor& xa, const at::Tensor& xb, const std::vector<i
 //   ESWN_RADIUS_VARIANT     "new" (default) or "old" (the WMMA count + fill kernels)
 //   ESWN_RADIUS_MASK_BYTES  bitmask budget of the new variant in bytes (default 32 MiB);
 //                           rows past it are recomputed by a second screen, 0 = always
-//   ESWN_RADIUS_FILL        "warp" (default: radius_mask_fill_kernel, the fill measured on the
-//                           card) or "block" (radius_mask_fill_block_kernel where it applies,
-//                           VEC4 rows of D <= 256; not yet run on a card, so opt-in until it
-//                           has passed tests/cuda_radius_fill_check.py and memcheck there)
+//   ESWN_RADIUS_FILL        "warp" (default: radius_mask_fill_kernel) or "block"
+//                           (radius_mask_fill_block_kernel where it applies, VEC4 rows of
+//                           D <= 256). On the H100 (2026-12-24) the block fill was bit-identical
+//                           and memcheck-clean but slower, 193.5 against 149.8 us at B = 8,
+//                           N = M = 4096, D = 240: the warp fill stays the default
 struct RadiusOptions {
   bool use_old = false;
   bool block_fill = false;

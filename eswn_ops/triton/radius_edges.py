@@ -156,26 +156,30 @@ from torch._subclasses.functional_tensor import FunctionalTensorMode
 from torch.library import triton_op
 
 from eswn_ops import _validate as V
+from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._launch import launcher
 from eswn_ops.triton._utils import (FLOAT_DTYPES, acc_dtype, any_zero, known_zero, block_c, cdiv,
                                     check_index, interpreting, seg_bounds)
 
 # Settings of the screened path (fp32/fp16/bf16, max_neighbors=None); tests and sweeps change
 # them. Tile sizes: powers of two, block_n/block_m >= 16, block_k >= 16 (fp16/bf16 MMA; 8 for
-# TF32), exact_rows divides block_n. Defaults reasoned for the H100 (not measured): 128 x 128
-# x 32 at 8 warps is the count kernel ptxas fits without spills (198 registers, sm_90a).
+# TF32), exact_rows divides block_n. Defaults measured on an H100 (2026-12-24, B = 8, N = M =
+# 4096, D = 240, benchmarks/RESULTS.md "Seventh series"): the flattened count pass at 64 x 64
+# tiles, 4 warps, 3 stages (two CTAs an SM) took the op to 1.67-1.68 ms, against 2.01-2.07 ms
+# for the per-tile count pass at 128 x 128, 8 warps (one CTA an SM: 198 registers) and 1.79-2.36
+# for the other tiles tried (64 x 64 at 2 / 4 stages or 8 warps, 32 x 64, 64 x 32, 64 x 128).
 CONFIG = {
     "screen": True,            # False: the direct-difference kernels for every dtype
     "margin_scale": 2.0,       # safety factor on the rigorous bound (huge: every tile exact)
     "input_precision": "tf32",  # fp32 inputs: "tf32" | "tf32x3" | "ieee" (the bound follows)
     "emulate_tf32": False,     # tests: truncate fp32 operands to TF32 before tl.dot
     "check_fill": False,       # debugging: compare the fill's hit counts with the count pass
-    "block_n": 128,            # A rows per tile
-    "block_m": 128,            # B columns per tile
+    "block_n": 64,             # A rows per tile
+    "block_m": 64,             # B columns per tile
     "block_k": 32,             # K chunk of tl.dot
-    "num_warps": 8,
+    "num_warps": 4,
     "num_stages": 3,
-    "flat_count": False,       # count pass as one (tile, K chunk) loop (_screen_count_flat)
+    "flat_count": True,        # count pass as one (tile, K chunk) loop (_screen_count_flat)
     "exact_rows": 32,          # rows per step of the exact branch
     "chunk_m": 512,            # target B columns per program (sets the column parts S)
     "max_parts": 64,           # cap on S (counts are NA x S int32)
@@ -932,7 +936,7 @@ def _forward_exact(xa, xb, ptr_a, ptr_b, r, k, max_edges):
     return src, dst, dist
 
 
-@triton_op("eswn_ops::triton_radius_edges", mutates_args=())
+@triton_op_with_body("eswn_ops::triton_radius_edges")
 def _radius_op(xa: Tensor, xb: Tensor, ptr_a: Tensor, ptr_b: Tensor, r: float,
                max_neighbors: int = -1, max_edges: int = -1) -> Tuple[Tensor, Tensor, Tensor]:
     r = _check_inputs(xa, xb, ptr_a, ptr_b, r)
@@ -1018,6 +1022,10 @@ def _backward(ctx, g_src, g_dst, g_dist):
 
 
 _radius_op.register_autograd(_backward, setup_context=_setup)
+# in plain eager mode the op's body runs directly, with its autograd formula (as the segment
+# ops do, eswn_ops/triton/_eager.py): the custom-op dispatch costs tens of us a call, and on the
+# card that host time left the GPU idle (benchmarks/NOTES.md, "Triton radius_edges host path")
+_RadiusEager = eager_function(_radius_op, _setup, _backward)
 
 
 def radius_edges(xa: Tensor, xb: Tensor, ptr_a: Tensor, ptr_b: Tensor, r: float,
@@ -1026,6 +1034,8 @@ def radius_edges(xa: Tensor, xb: Tensor, ptr_a: Tensor, ptr_b: Tensor, r: float,
     (src, dst). None is accepted for max_neighbors / max_edges (= -1, no limit)."""
     k = -1 if max_neighbors is None else int(max_neighbors)
     me = -1 if max_edges is None else int(max_edges)
+    if eager_ok(xa, xb, ptr_a, ptr_b):
+        return _RadiusEager.call(xa, xb, ptr_a, ptr_b, float(r), k, me)
     return torch.ops.eswn_ops.triton_radius_edges(xa, xb, ptr_a, ptr_b, float(r), k, me)
 
 
