@@ -130,8 +130,8 @@ def main(argv=None):
         print(f"{r_['variant']:<36} {r_['edges']:>9} {r_['ms']:>9.2f} "
               f"{r_['peak_bytes'] / 2**20:>10.1f} {r_['peak_over_output']:>9.2f} "
               f"{r_['speedup_vs_cdist']:>7.2f}x")
+    os.makedirs(args.out, exist_ok=True)  # the JSON below; with --profile, the traces first
     if args.profile:  # after the table: a profiler failure must not cost the timings above
-        os.makedirs(args.out, exist_ok=True)
         for r_ in rows:
             be, fn = runs[r_["variant"]]
             try:
@@ -152,7 +152,6 @@ def main(argv=None):
 
                 print(report(trace, rows=8))
                 os.remove(trace)
-    os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "radius_gpu.json"), "w") as fh:
         json.dump(dict(meta=m, r=r, rows=rows), fh, indent=1)
 

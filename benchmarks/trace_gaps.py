@@ -82,18 +82,19 @@ def overlap(idle: List[Interval], a: float, b: float) -> float:
 
 
 def _slices(events: List[dict]):
-    """Per thread: (name, top-level name, start, end) of each exclusive time slice, i.e. the
-    stretches in which an op is the innermost running one."""
+    """One thread's ops: (name, top-level name, start, end) of each exclusive time slice,
+    i.e. the stretches in which an op is the innermost running one. ``cursor`` is the end of
+    the slices emitted so far; it never lies before the start of the op on top of the stack."""
     evs = sorted(events, key=lambda e: (e["ts"], -e["dur"]))
-    stack: List[Tuple[str, float, float]] = []  # (name, start, end)
+    stack: List[Tuple[str, float]] = []  # (name, end)
     out = []
 
     def pop_until(t):
         # close every op that ends before t; each one's last slice runs from the latest of
         # its children's ends to its own end
         nonlocal cursor
-        while stack and stack[-1][2] <= t:
-            name, _, end = stack.pop()
+        while stack and stack[-1][1] <= t:
+            name, end = stack.pop()
             if end > cursor:
                 out.append((name, stack[0][0] if stack else name, cursor, end))
             cursor = max(cursor, end)
@@ -103,9 +104,9 @@ def _slices(events: List[dict]):
         a, b = float(e["ts"]), float(e["ts"]) + float(e["dur"])
         pop_until(a)
         if stack and a > cursor:  # the parent's stretch before this child
-            out.append((stack[-1][0], stack[0][0], max(cursor, stack[-1][1]), a))
+            out.append((stack[-1][0], stack[0][0], cursor, a))
         cursor = max(cursor, a)
-        stack.append((e["name"], a, b))
+        stack.append((e["name"], b))
     pop_until(float("inf"))
     return out
 

@@ -6,15 +6,16 @@ Forward, fp32 / fp16 / bf16 inputs without max_neighbors: tensor-core screen + e
 src/dst identical to the direct-difference kernels further below, see "Exactness";
 CONFIG["screen"] = False restores those for every dtype)
 
-Every path first reads ptr_a / ptr_b to the host in one copy and checks them there (first 0,
-non-decreasing, last = the row count), raising the public wrapper's ValueError, which leaves
-their values to this op.
+Every path reads ptr_a / ptr_b to the host in one copy and checks them there (first 0,
+non-decreasing, last = the row count) before anything depends on them, raising the public
+wrapper's ValueError, which leaves their values to this op; the screened path does it after
+launching the row terms (step 0), which need no offsets, so the read waits on GPU work.
 
 0. ``_row_terms`` (one read of xa, one of xb): per row na = |a|^2 (fp32 direct sum of
    squares), ta = na - r2, the row's share of the margin ma = K0 + C na (below), and a
    non-finite flag (replaces torch isfinite().any()); for B: tb = nb, mb = C nb. A row with
    |x|^2 > ~FLT_MAX/4 (or NaN) gets m = +inf: always decided exactly, so the screen's
-   arithmetic cannot overflow unnoticed. A block table (torch, on the host copy of the
+   arithmetic cannot overflow unnoticed. A block table (numpy, on the host copy of the
    offsets, then one copy to the device) cuts every pair's A rows into blocks of BLOCK_N rows
    that never straddle two pairs (at most cdiv(NA, BLOCK_N) + B blocks: a bound known on the
    host); each has its pair's B range.
@@ -33,7 +34,9 @@ their values to this op.
    direct-difference fp32 d2 computed by the very ``_d2_tile`` of the exact kernels (same
    loop over d, same rounding), EXACT_R rows at a time (registers). The pass stores hits
    per (row, part) in counts[NA, S] (int32) and a 64-bit mask of the part's tiles that hold
-   hits (tile j -> bit min(j, 63)).
+   hits (tile j -> bit min(j, 63)). By default (CONFIG["flat_count"]) the count pass is
+   ``_screen_count_flat`` instead: the same tiles and decisions, its first 63 tiles as one
+   (tile, K chunk) loop that Triton pipelines across tiles; same counts and mask.
 2. incl = cumsum(counts flattened row-major) (torch): (row, part) owns output positions
    [incl - count, incl). The second host read fetches the total with the two non-finite flags;
    errors (non-finite xa / xb, max_edges exceeded) are raised before src/dst/dist exist.
@@ -774,15 +777,14 @@ def _use_screen(dtype: torch.dtype, k: int) -> bool:
     return bool(CONFIG["screen"]) and k < 0 and dtype != torch.float64
 
 
-def _block_table(ptr_a: np.ndarray, ptr_b: np.ndarray, NA: int, NB: int, BN: int):
+def _block_table(pa: np.ndarray, pb: np.ndarray, NA: int, NB: int, BN: int):
     """(G, 4) int64 [row0, row1, lo, hi] of the row blocks (pair-aligned, BN rows at most;
     row1 = the pair's last row + 1, lo / hi = its B range; G = cdiv(NA, BN) + B is a host bound,
     the rows past the real blocks are all 0: empty, no columns), from the host offsets, in
     numpy (~12 small ops, ~20 us, against ~300 us for the same in torch ops on CPU tensors).
     The offsets are the ones _host_offsets has checked (0 first, non-decreasing, the row
     count last), so every block lies inside xa and its columns inside xb."""
-    B = ptr_a.shape[0] - 1
-    pa, pb = ptr_a, ptr_b
+    B = pa.shape[0] - 1
     nblk = np.where(pb[1:] > pb[:-1], (pa[1:] - pa[:-1] + BN - 1) // BN, 0)
     G = cdiv(NA, BN) + B
     pair = np.repeat(np.arange(B), nblk)  # the pair of each real block (sum(nblk) <= G)
