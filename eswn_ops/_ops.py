@@ -38,7 +38,49 @@ def _triton_op(name: str):
 def _op(name: str, backend: str):
     if backend == "triton":
         return _triton_op(name)
-    return getattr(torch.ops.eswn_ops, name)
+    fast = _COMPILED.get(name)
+    if fast is None:
+        fast = _COMPILED[name] = _compiled_call(name)
+    return fast
+
+
+_COMPILED = {}  # op name -> its _compiled_call
+_PLAIN = (Tensor, torch.nn.Parameter)  # subclasses (DTensor, ...) keep the full dispatch
+
+
+def _compiled_call(name: str):
+    """``torch.ops.eswn_ops.<name>``, called below the Autograd key when autograd has nothing
+    to record (plain eager mode, plain tensors, no input requiring grad or grad mode off).
+
+    Why: the autograd formulas are registered with ``torch.library.register_autograd``, whose
+    kernel at the Autograd key is Python (torch/_library/autograd.py: a metadata object, a
+    context manager and a Python ``redispatch``) and runs on every call, with or without
+    grad. On the 2-core development CPU that is ~11 of radius_edges' 18 us and ~7 of
+    segment_max's 19 us of dispatch per call (2026-12-24, tiny inputs); on the GPU the ops
+    at the training size are bound by host time, and radius_edges is timed from an idle GPU,
+    so the host path before its first kernel is part of its time. Below autograd the
+    dispatcher goes straight to the backend kernel; the outputs are what the op returns
+    either way (they do not require grad here). Under torch.compile, a torch dispatch mode
+    (fake tensors, make_fx, functionalization), functorch transforms or tensor subclasses,
+    the full dispatch runs as before."""
+    op = getattr(torch.ops.eswn_ops, name)
+    default = op.default
+    below = torch._C._AutoDispatchBelowAutograd
+    dispatch_stack = torch._C._len_torch_dispatch_stack
+    functorch = torch._C._are_functorch_transforms_active
+    compiling = torch.compiler.is_compiling
+
+    def call(*args):
+        if compiling() or dispatch_stack() or functorch():
+            return op(*args)
+        grad = torch.is_grad_enabled()
+        for a in args:  # a loop, not all(<generator>): this path is a few us long
+            if isinstance(a, Tensor) and (type(a) not in _PLAIN or (grad and a.requires_grad)):
+                return op(*args)
+        with below():
+            return default(*args)
+
+    return call
 
 
 # --------------------------------------------------------------------------------------------
