@@ -10,6 +10,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
+#include <cstring>
 #include <limits>
 #include <string>
 #include <vector>
@@ -30,10 +31,13 @@ std::vector<int64_t> host_offsets(const at::Tensor& p, const char* name) {
   return std::vector<int64_t>(d, d + h.numel());
 }
 
-// ptr_a / ptr_b on the host without waiting for the work queued after them: one pinned copy of
-// both, enqueued by the constructor, an event behind it, and finish() waiting for that event
-// only. Offsets on the CPU (no wait at all) or on another device than the stream's are copied
-// one by one in finish().
+// ptr_a / ptr_b on the host without waiting for the work queued after them: both copied raw
+// (int32 or int64, as given) into one pinned buffer by two cudaMemcpyAsync on the current
+// stream, an event behind them, and finish() waiting for that event only, then widening to
+// int64 on the host. No at::cat / dtype conversion on the device: the op is timed from an idle
+// GPU, and those launches and their allocation sat on the host path before its first kernel.
+// Offsets on the CPU (no wait at all) or on another device than the stream's are copied one by
+// one in finish().
 class OffsetsCopy {
  public:
   OffsetsCopy(const at::Tensor& p, const at::Tensor& q) : p_(p), q_(q) {
@@ -42,12 +46,33 @@ class OffsetsCopy {
     async_ = p.is_cuda() && q.device() == p.device() &&
              p.device().index() == c10::cuda::current_device();
     if (!async_) return;
-    at::Tensor both = at::cat({p.reshape({-1}).to(at::kLong), q.reshape({-1}).to(at::kLong)});
-    host_ = at::empty({both.numel()},
-                      at::TensorOptions().dtype(at::kLong).pinned_memory(true));
-    // stream-ordered: `both` may be freed after this, its block is reused only by later work
-    host_.copy_(both, /*non_blocking=*/true);
+    pc_ = p.contiguous();  // 1-D offsets are contiguous unless a strided view was passed
+    qc_ = q.contiguous();
+    const size_t pbytes = static_cast<size_t>(pc_.numel()) * pc_.element_size();
+    const size_t qbytes = static_cast<size_t>(qc_.numel()) * qc_.element_size();
+    host_ = at::empty({static_cast<int64_t>(pbytes + qbytes)},
+                      at::TensorOptions().dtype(at::kByte).pinned_memory(true));
+    cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+    uint8_t* h = host_.data_ptr<uint8_t>();
+    if (pbytes > 0)
+      C10_CUDA_CHECK(cudaMemcpyAsync(h, pc_.data_ptr(), pbytes, cudaMemcpyDeviceToHost, stream));
+    if (qbytes > 0)
+      C10_CUDA_CHECK(cudaMemcpyAsync(h + pbytes, qc_.data_ptr(), qbytes, cudaMemcpyDeviceToHost,
+                                     stream));
     done_.record(at::cuda::getCurrentCUDAStream());
+    pending_ = true;
+  }
+
+  // The copies write into host_ until the event: never hand the pinned block back to the
+  // caching host allocator (which knows nothing of raw copies) before they are done, also when
+  // an error unwinds the op between the constructor and finish().
+  ~OffsetsCopy() {
+    if (pending_) {
+      try {
+        done_.synchronize();
+      } catch (...) {
+      }
+    }
   }
 
   void finish(std::vector<int64_t>& hp, std::vector<int64_t>& hq) {
@@ -57,17 +82,29 @@ class OffsetsCopy {
       return;
     }
     done_.synchronize();
-    const int64_t* d = host_.data_ptr<int64_t>();
-    const int64_t np = p_.numel();
-    hp.assign(d, d + np);
-    hq.assign(d + np, d + host_.numel());
+    pending_ = false;
+    const uint8_t* h = host_.data_ptr<uint8_t>();
+    widen(h, pc_, hp);
+    widen(h + static_cast<size_t>(pc_.numel()) * pc_.element_size(), qc_, hq);
   }
 
  private:
+  static void widen(const uint8_t* h, const at::Tensor& t, std::vector<int64_t>& out) {
+    const int64_t n = t.numel();
+    out.resize(static_cast<size_t>(n));
+    if (t.scalar_type() == at::kLong) {
+      std::memcpy(out.data(), h, static_cast<size_t>(n) * sizeof(int64_t));
+    } else {  // int32 (check_index_tensor admits int32 and int64 only)
+      const int32_t* v = reinterpret_cast<const int32_t*>(h);
+      for (int64_t i = 0; i < n; ++i) out[i] = v[i];
+    }
+  }
+
   const at::Tensor& p_;
   const at::Tensor& q_;
   bool async_ = false;
-  at::Tensor host_;
+  bool pending_ = false;
+  at::Tensor pc_, qc_, host_;
   at::cuda::CUDAEvent done_;
 };
 
