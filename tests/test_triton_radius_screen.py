@@ -107,6 +107,20 @@ def test_random_pairs(D, scale):
     assert got[0].numel() > 50
 
 
+def test_separate_distance_pass():
+    # tiles of more than 8,192 elements (or fuse_dist off) leave src / dist to _row_dist; the
+    # fused fill and that pass give the same edges and the same distances (up to the order of
+    # the sums)
+    gen = torch.Generator().manual_seed(5)
+    xa, xb, pa, pb = pairs_case(gen, [45, 0, 70, 9], [50, 8, 0, 21], 21)
+    r = radius_for(xa, xb, pa, pb)
+    fused = check(xa, xb, pa, pb, r)
+    apart = check(xa, xb, pa, pb, r, fuse_dist=False)
+    assert torch.equal(fused[0], apart[0]) and torch.equal(fused[1], apart[1])
+    torch.testing.assert_close(fused[2], apart[2], rtol=2e-6, atol=2e-6)
+    assert fused[0].numel() > 50
+
+
 def test_one_pair_bigger_than_parts_and_one_part():
     # S = 1 (one part), and a pair far larger than S * chunk_m
     gen = torch.Generator().manual_seed(11)

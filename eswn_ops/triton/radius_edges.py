@@ -44,10 +44,18 @@ launching the row terms (step 0), which need no offsets, so the read waits on GP
    with the same tile code (so the same decisions), and writes dst of each hit at
    incl - count + running count + rank in the tile row: canonical (src, dst) order, no sort,
    no atomics. (On clustered data the hits sit in few tiles, so this pass is cheap.)
-4. ``_row_dist``, a program per A row: src = row and dist = sqrt_rn(fp32 sum_d (xa[src, d]
-   - xb[dst, d])^2), the exact direct-difference distance, summed as a [BLOCK_E, BLOCK_D]
-   tile (so in another order than the d loop: it may differ from the old kernels' dist in
-   the last bit), cast to the input dtype.
+   With tiles of at most 8,192 elements (the default 64 x 64; CONFIG["fuse_dist"]) the fill
+   also writes src and dist: per tile with hits it computes the direct-difference d2 of the
+   whole tile with ``_d2_tile`` (the exact branch's loop: the same fp32 values the exact
+   kernels compute, so dist is theirs bit for bit), dist = sqrt_rn(d2) cast to the input
+   dtype, and decides a near tile by that d2 for all its rows at once. Each B row is then
+   read once per tile rather than once per edge: at B = 8, N = M = 4096, D = 240, the
+   separate pass below moved 1.05 M x 960 B = 1.0 GB through L2 in 205 us (H100,
+   2026-12-24), while the ~512 tiles holding the hits read 512 x 2 x 64 rows x 960 B = 63 MB.
+4. Larger tiles: ``_row_dist``, a program per A row: src = row and dist = sqrt_rn(fp32
+   sum_d (xa[src, d] - xb[dst, d])^2), summed as a [BLOCK_E, BLOCK_D] tile (so in another
+   order than the d loop: it may differ from the old kernels' dist in the last bit), cast
+   to the input dtype.
 
 Margin (a rigorous bound; per element; fp32 arithmetic)
   u = 2^-23 bounds the relative error of one fp32 operation, for round-to-nearest (2^-24)
@@ -187,7 +195,8 @@ CONFIG = {
     "chunk_m": 512,            # target B columns per program (sets the column parts S)
     "max_parts": 64,           # cap on S (counts are NA x S int32)
     "norm_block_r": 16,        # _row_terms rows per program
-    "dist_block_e": 32,        # _row_dist edges per step
+    "fuse_dist": True,         # the fill writes src / dist (tiles <= 8,192 elements)
+    "dist_block_e": 32,        # _row_dist edges per step (tiles of more than 8,192 elements)
     "dist_block_d": 128,       # _row_dist feature block (cap)
 }
 
@@ -486,6 +495,20 @@ def _emit(dst_ptr, hit, cols, base, run, lim):
 
 
 @triton.jit
+def _emit_edges(dst_ptr, src_ptr, dist_ptr, hit, rows, cols, d2e, base, run, lim):
+    """_emit with src and dist too: dist = sqrt_rn(d2e) in the output dtype (as _radius_fill
+    writes it)."""
+    h = hit.to(tl.int32)
+    idx = base[:, None] + (run[:, None] + (tl.cumsum(h, axis=1) - h))
+    ok = hit & (idx < lim[:, None])
+    zero = tl.zeros_like(idx)
+    tl.store(dst_ptr + idx, cols[None, :] + zero, mask=ok)
+    tl.store(src_ptr + idx, rows[:, None] + zero, mask=ok)
+    tl.store(dist_ptr + idx, tl.sqrt_rn(d2e).to(dist_ptr.dtype.element_ty), mask=ok)
+    return tl.sum(h, axis=1)
+
+
+@triton.jit
 def _program_block(pid, S, tab_ptr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr):
     """Program (block p, column part s) of the screen passes: (p, s, row0, row1, c0, c1,
     rows, rv): the block's rows and the part's columns [c0, c1) of its pair's B range."""
@@ -549,16 +572,20 @@ def _count_tiles(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, row0, row1, m
 
 @triton.jit
 def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr,
-                 cnt_ptr, tmask_ptr, incl_ptr, dst_ptr, fcnt_ptr, D, S, TOTAL,
-                 FILL: tl.constexpr, ALL: tl.constexpr, PREC: tl.constexpr,
+                 cnt_ptr, tmask_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, fcnt_ptr, D, S,
+                 TOTAL, FILL: tl.constexpr, ALL: tl.constexpr, PREC: tl.constexpr,
                  NATIVE: tl.constexpr, EMU_TF32: tl.constexpr, BLOCK_N: tl.constexpr,
                  BLOCK_M: tl.constexpr, BLOCK_K: tl.constexpr, EXACT_R: tl.constexpr,
-                 CHECK: tl.constexpr):
+                 CHECK: tl.constexpr, FUSED_DIST: tl.constexpr):
     """Program (block p, column part s). Count pass (FILL=False): hits per (row, part) into
     cnt, and a bit mask of the part's tiles that have hits (bit min(j, 63) for tile j) into
     tmask. Fill pass: recomputes only those tiles (the same _screen_tile and _exact_sub, so
     the same decisions) and writes dst of each hit at its canonical position (CHECK: and its
-    hit counts into fcnt). The exact branch works on EXACT_R rows at a time (registers)."""
+    hit counts into fcnt). The exact branch works on EXACT_R rows at a time (registers).
+    FUSED_DIST (tiles of at most 8,192 elements): the fill also writes src and dist, from the
+    direct-difference d2 of the whole tile (``_d2_tile``, the exact branch's arithmetic), and
+    decides a near tile by that same d2 for all its rows at once (elementwise the values the
+    count pass's EXACT_R-row steps computed, so the same decisions); no ``_row_dist`` then."""
     pid = tl.program_id(0)
     s, row0, row1, c0, c1, rows, rv = _program_block(pid, S, tab_ptr, BLOCK_N, BLOCK_M)
     r2, ta, ma, slot = _block_terms(r2_ptr, ta_ptr, ma_ptr, rows, rv, S, s)
@@ -576,7 +603,14 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
                 hit, near_any = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma,
                                              cols, cv, D, ALL, PREC, NATIVE, EMU_TF32,
                                              BLOCK_N, BLOCK_M, BLOCK_K)
-                if near_any:
+                if FUSED_DIST:
+                    d2e = _d2_tile(xa_ptr, xb_ptr, rows, rv, cols, cv, D, False, BLOCK_N,
+                                   BLOCK_M)
+                    if near_any:
+                        hit = (rv[:, None] & cv[None, :]) & (d2e <= r2)
+                    run += _emit_edges(dst_ptr, src_ptr, dist_ptr, hit, rows, cols, d2e, base,
+                                       run, lim)
+                elif near_any:
                     for rr in range(0, BLOCK_N, EXACT_R):
                         srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv,
                                                     r2, D, EXACT_R, BLOCK_M)
@@ -846,9 +880,10 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
             tab = tab.to(dev)
         tmask = torch.empty(G * S, dtype=torch.int64, device=dev)
         check = bool(cfg["check_fill"])
+        fused = bool(cfg["fuse_dist"]) and BN * BM <= 8192
         kw = dict(ALL=every, PREC=prec, NATIVE=native, EMU_TF32=bool(cfg["emulate_tf32"]),
                   BLOCK_N=BN, BLOCK_M=BM, BLOCK_K=BK, EXACT_R=min(cfg["exact_rows"], BN),
-                  CHECK=check, num_warps=cfg["num_warps"],
+                  CHECK=check, FUSED_DIST=fused, num_warps=cfg["num_warps"],
                   num_stages=cfg["num_stages"])
         grid = (G * S,)
         if cfg["flat_count"] and not every:
@@ -860,22 +895,23 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
                 num_stages=cfg["num_stages"])
         else:
             launcher(_screen_pass)[grid](
-                xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, tmask, tmask, tmask, D, S, 0,
-                FILL=False, **kw)
+                xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, tmask, tmask, tmask, ta,
+                tmask, D, S, 0, FILL=False, **kw)
         incl = torch.cumsum(counts, 0, dtype=torch.int64)
         flags = [bad_a.max().to(torch.int64), bad_b.max().to(torch.int64), incl[-1]]
     total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
     if total > 0:
         fcnt = torch.zeros_like(counts) if check else counts
         launcher(_screen_pass)[grid](
-            xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, incl, dst, fcnt, D, S, total,
-            FILL=True, **kw)
+            xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, incl, dst, src, dist, fcnt, D, S,
+            total, FILL=True, **kw)
         if check and not torch.equal(fcnt, counts):  # a second host read, debugging only
             raise RuntimeError("radius_edges: the fill pass found other hits than the count "
                                "pass (the screen's error bound does not hold?)")
-        launcher(_row_dist)[(NA,)](
-            xa, xb, counts, incl, dst, src, dist, NB, D, S, total,
-            BLOCK_E=cfg["dist_block_e"], BLOCK_D=block_c(D, cap=cfg["dist_block_d"]))
+        if not fused:
+            launcher(_row_dist)[(NA,)](
+                xa, xb, counts, incl, dst, src, dist, NB, D, S, total,
+                BLOCK_E=cfg["dist_block_e"], BLOCK_D=block_c(D, cap=cfg["dist_block_d"]))
     return src, dst, dist
 
 
