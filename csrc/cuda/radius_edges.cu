@@ -191,18 +191,30 @@ RadiusMeta upload_meta(const MetaPlan& P, const at::Device& dev, at::Tensor& kee
 }
 
 // The one synchronisation that sizes the output: info (device, int64) = [edge count,
-// non-finite xa, non-finite xb]. Raises the input and max_edges errors before allocating
-// src / dst / dist (int64, int64, xa's dtype); returns the edge count.
-int64_t sync_and_allocate(const at::Tensor& info, int64_t max_edges, const at::Tensor& xa,
-                          at::Tensor& src, at::Tensor& dst, at::Tensor& dist) {
+// non-finite xa, non-finite xb], or, when `total` is given, the edge count read from there (the
+// last row end of the scan) and only the flags from info. Raises the input and max_edges
+// errors before allocating src / dst / dist (int64, int64, xa's dtype); returns the edge count.
+int64_t sync_and_allocate(const at::Tensor& info, const int64_t* total_dev, int64_t max_edges,
+                          const at::Tensor& xa, at::Tensor& src, at::Tensor& dst,
+                          at::Tensor& dist) {
   // through pinned memory (the caching host allocator's block): no staging copy in the driver,
   // which a pageable destination needs, on the op's critical path (the GPU idles until the
-  // fill is launched)
-  at::Tensor info_h =
-      at::empty({info.numel()}, at::TensorOptions().dtype(at::kLong).pinned_memory(true));
-  info_h.copy_(info, /*non_blocking=*/true);
-  at::cuda::getCurrentCUDAStream().synchronize();
-  const int64_t* ih = info_h.data_ptr<int64_t>();
+  // fill is launched); the count straight from the scan's last element (no device copy into
+  // info first: one launch fewer between the screen and this read)
+  at::Tensor info_h = at::empty({3}, at::TensorOptions().dtype(at::kLong).pinned_memory(true));
+  int64_t* ih = info_h.data_ptr<int64_t>();
+  cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  const int64_t* id = info.data_ptr<int64_t>();
+  if (total_dev != nullptr) {
+    C10_CUDA_CHECK(cudaMemcpyAsync(ih, total_dev, sizeof(int64_t), cudaMemcpyDeviceToHost,
+                                   stream));
+    C10_CUDA_CHECK(cudaMemcpyAsync(ih + 1, id + 1, 2 * sizeof(int64_t), cudaMemcpyDeviceToHost,
+                                   stream));
+  } else {
+    C10_CUDA_CHECK(cudaMemcpyAsync(ih, id, 3 * sizeof(int64_t), cudaMemcpyDeviceToHost, stream));
+  }
+  // also the wait that makes handing info_h back to the host allocator safe (raw copies)
+  C10_CUDA_CHECK(cudaStreamSynchronize(stream));
   TORCH_CHECK_VALUE(ih[1] == 0, "radius_edges: xa contains non-finite values (NaN or inf)");
   TORCH_CHECK_VALUE(ih[2] == 0, "radius_edges: xb contains non-finite values (NaN or inf)");
   const int64_t total = ih[0];
@@ -302,9 +314,10 @@ void radius_impl(const at::Tensor& xa, const at::Tensor& xb, const std::vector<i
         hits.data_ptr<int64_t>(), kept.data_ptr<int64_t>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     incl = at::cumsum(kept, 0);
-    info.narrow(0, 0, 1).copy_(incl.narrow(0, NA - 1, 1));
   }
-  const int64_t total = sync_and_allocate(info, max_edges, xa, src, dst, dist);
+  const int64_t total = sync_and_allocate(
+      info, NA > 0 ? incl.data_ptr<int64_t>() + (NA - 1) : nullptr, max_edges, xa, src, dst,
+      dist);
   if (total == 0) return;
 
   if constexpr (kTc) {
@@ -397,8 +410,8 @@ ScreenConsts screen_consts(int64_t D, float r2) {
 }
 
 // What the screen needs of the features alone: squared norms and the non-finite flags in
-// info = [edge total (filled later), non-finite xa, non-finite xb]. Launched before the offsets
-// are on the host.
+// info = [0 (the edge total is read from the scan: sync_and_allocate), non-finite xa,
+// non-finite xb]. Launched before the offsets are on the host.
 struct ScreenNorms {
   at::Tensor info, sqa, sqb;
 };
@@ -407,7 +420,9 @@ ScreenNorms screen_norms(const at::Tensor& xa, const at::Tensor& xb) {
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const int64_t NA = xa.size(0), NB = xb.size(0), D = xa.size(1);
   ScreenNorms N;
-  N.info = at::zeros({3}, xa.options().dtype(at::kLong));
+  // zeroed by a memset, not at::zeros' fill kernel (~host time before the first kernel)
+  N.info = at::empty({3}, xa.options().dtype(at::kLong));
+  C10_CUDA_CHECK(cudaMemsetAsync(N.info.data_ptr<int64_t>(), 0, 3 * sizeof(int64_t), stream));
   N.sqa = at::empty({std::max<int64_t>(NA, 1)}, xa.options());
   N.sqb = at::empty({std::max<int64_t>(NB, 1)}, xa.options());
   if (NA > 0) {
@@ -493,9 +508,10 @@ void radius_screen_float(const at::Tensor& xa, const at::Tensor& xb,
         slot_cp.data_ptr<int>(), M, NA, k, hits.data_ptr<int64_t>(), kept.data_ptr<int64_t>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     incl = at::cumsum(kept.narrow(0, 0, NA), 0);
-    info.narrow(0, 0, 1).copy_(incl.narrow(0, NA - 1, 1));
   }
-  const int64_t total = sync_and_allocate(info, max_edges, xa, src, dst, dist);
+  const int64_t total = sync_and_allocate(
+      info, NA > 0 ? incl.data_ptr<int64_t>() + (NA - 1) : nullptr, max_edges, xa, src, dst,
+      dist);
   if (total == 0) return;
 
   if (n_cov > 0) {
