@@ -195,7 +195,7 @@ CONFIG = {
     "chunk_m": 512,            # target B columns per program (sets the column parts S)
     "max_parts": 64,           # cap on S (counts are NA x S int32)
     "norm_block_r": 16,        # _row_terms rows per program
-    "fuse_dist": True,         # the fill writes src / dist (tiles <= 8,192 elements)
+    "fuse_dist": False,        # the fill writes src / dist (tiles <= 8,192 elements; slower)
     "dist_block_e": 32,        # _row_dist edges per step (tiles of more than 8,192 elements)
     "dist_block_d": 128,       # _row_dist feature block (cap)
 }
