@@ -92,8 +92,11 @@ def radius_for(xa, xb, pa, pb, per_row=6.0):
 # several pairs, empty ones on either side, sizes not multiples of the tiles, D not a
 # multiple of BLOCK_K, D = 1
 @pytest.mark.parametrize("D", [1, 5, 21])
-@pytest.mark.parametrize("scale", [2.0, HUGE, 0.0], ids=["margin", "all-exact", "screen-only"])
+@pytest.mark.parametrize("scale", [2.0, 300.0, HUGE, 0.0],
+                         ids=["margin", "wide-margin", "all-exact", "screen-only"])
 def test_random_pairs(D, scale):
+    # wide-margin: a margin that puts a near element in some rows of a tile and not in
+    # others, so that both the screened and the exactly decided rows of one tile are written
     gen = torch.Generator().manual_seed(D)
     na, nb = [45, 0, 70, 9, 33], [50, 8, 0, 21, 140]
     xa, xb, pa, pb = pairs_case(gen, na, nb, D)

@@ -29,10 +29,13 @@ launching the row terms (step 0), which need no offsets, so the read waits on GP
      e    = (ta_i + tb_j) - 2 acc           (the screened d2 - r2)
      hit  = e <= 0;   near = not(|e| > ma_i + mb_j)   (NaN -> near)
    Rows/columns outside the block load ta/tb = +inf, mb = 0 (e = +inf: no hit, not near,
-   no 2-D mask). If any element of the tile is near (runtime branch on a tile reduction),
-   the whole tile is decided exactly instead: hit = in_pair & (d2e <= r2), d2e the
-   direct-difference fp32 d2 computed by the very ``_d2_tile`` of the exact kernels (same
-   loop over d, same rounding), EXACT_R rows at a time (registers). The pass stores hits
+   no 2-D mask). A row of the tile with a near element (per row, from the same row
+   reduction that counts its hits) is decided exactly in that tile instead: hit = in_pair &
+   (d2e <= r2), d2e the direct-difference fp32 d2 computed by the very ``_d2_tile`` of the
+   exact kernels (same loop over d, same rounding), EXACT_R rows at a time (registers); its
+   other rows keep the screen's decisions (rows are independent, and every pass splits a
+   tile's rows the same way). (Per tile until 2026-12-24: a whole-tile reduction, which
+   crosses the warps, for every tile of the count pass.) The pass stores hits
    per (row, part) in counts[NA, S] (int32) and a 64-bit mask of the part's tiles that hold
    hits (tile j -> bit min(j, 63)). By default (CONFIG["flat_count"]) the count pass is
    ``_screen_count_flat`` instead: the same tiles and decisions, its first 63 tiles as one
@@ -427,13 +430,30 @@ def _screen_dot(xa_ptr, xb_ptr, rows, rv, cols, cv, D, PREC: tl.constexpr,
 
 @triton.jit
 def _classify(acc, tb_ptr, mb_ptr, ta, ma, cols, cv):
-    """(hit, near_any) of a tile from its products acc (see _screen_tile)."""
+    """(hit, cnt, rnear) of a tile from its products acc (see _screen_tile): hit per element,
+    and per row its screened hits cnt and whether it holds a near element, from one row
+    reduction (hits in the low 16 bits, near elements above). Per row, not per tile: a
+    reduction over the whole tile crosses the warps (shared memory and barriers, five
+    BAR.SYNC per tile in the flat count pass's SASS at 64 x 64, 4 warps), a row reduction
+    stays within a warp."""
     tb = tl.load(tb_ptr + cols, mask=cv, other=float("inf"))
     mb = tl.load(mb_ptr + cols, mask=cv, other=0.0)
     e = (ta[:, None] + tb[None, :]) - 2.0 * acc
     hit = e <= 0.0
     near = ~(tl.abs(e) > (ma[:, None] + mb[None, :]))
-    return hit, tl.max(tl.max(near.to(tl.int32), axis=1), axis=0) > 0
+    v = tl.sum(hit.to(tl.int32) + (near.to(tl.int32) << 16), axis=1)
+    return hit, v & 0xFFFF, v >= 0x10000
+
+
+@triton.jit
+def _or(a, b):
+    return a | b
+
+
+@triton.jit
+def _any(v):
+    """Whether any entry of the bool vector v is set."""
+    return tl.max(v.to(tl.int32), axis=0) > 0
 
 
 @triton.jit
@@ -441,20 +461,22 @@ def _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, cols, cv, D,
                  ALL: tl.constexpr, PREC: tl.constexpr, NATIVE: tl.constexpr,
                  EMU_TF32: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr,
                  BLOCK_K: tl.constexpr):
-    """The screen of one tile (the same code in both passes): (hit, near_any).
+    """The screen of one tile (the same code in both passes): (hit, cnt, rnear).
 
     ta = na - r2 (+inf for rows outside the block), ma = the row's margin share; columns
     outside cv get tb = +inf, mb = 0. So e = +inf (no hit, not near) outside the block with
-    no mask; overflow or NaN makes an element near. near_any: some element has
-    |e| <= margin, and the caller decides the whole tile exactly instead."""
+    no mask; overflow or NaN makes an element near. rnear: the row has an element with
+    |e| <= margin, and the caller decides that row of the tile exactly instead (every pass
+    the same way: rows are independent)."""
     if ALL:  # r = inf: every in-pair element is a hit
         hit = rv[:, None] & cv[None, :]
-        near_any = False
+        cnt = tl.sum(hit.to(tl.int32), axis=1)
+        rnear = cnt < 0
     else:
         acc = _screen_dot(xa_ptr, xb_ptr, rows, rv, cols, cv, D, PREC, NATIVE, EMU_TF32,
                           BLOCK_N, BLOCK_M, BLOCK_K)
-        hit, near_any = _classify(acc, tb_ptr, mb_ptr, ta, ma, cols, cv)
-    return hit, near_any
+        hit, cnt, rnear = _classify(acc, tb_ptr, mb_ptr, ta, ma, cols, cv)
+    return hit, cnt, rnear
 
 
 @triton.jit
@@ -553,17 +575,16 @@ def _count_tiles(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, row0, row1, m
                  BLOCK_K: tl.constexpr, EXACT_R: tl.constexpr):
     """The count pass over the part's tiles from column m0 on, one tile at a time: adds each
     row's hits to run and sets tile j's bit min(j, 63) of tmask when it has any (j counted
-    from c0); a tile with a near element is counted by the exact branch."""
+    from c0); a row with a near element in the tile is counted there by the exact branch."""
     for m in range(m0, c1, BLOCK_M):
         cols = m + tl.arange(0, BLOCK_M)
         cv = cols < c1
-        hit, near_any = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma,
-                                     cols, cv, D, ALL, PREC, NATIVE, EMU_TF32,
-                                     BLOCK_N, BLOCK_M, BLOCK_K)
-        cnt = tl.sum(hit.to(tl.int32), axis=1)
-        if near_any:
-            cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R,
-                               BLOCK_N, BLOCK_M)
+        hit, cnt, rnear = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma,
+                                       cols, cv, D, ALL, PREC, NATIVE, EMU_TF32,
+                                       BLOCK_N, BLOCK_M, BLOCK_K)
+        if _any(rnear):
+            cnt = tl.where(rnear, _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D,
+                                               EXACT_R, BLOCK_N, BLOCK_M), cnt)
         run += cnt
         j = tl.minimum((m - c0) // BLOCK_M, 63)
         tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << j)
@@ -584,8 +605,8 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
     hit counts into fcnt). The exact branch works on EXACT_R rows at a time (registers).
     FUSED_DIST (tiles of at most 8,192 elements): the fill also writes src and dist, from the
     direct-difference d2 of the whole tile (``_d2_tile``, the exact branch's arithmetic), and
-    decides a near tile by that same d2 for all its rows at once (elementwise the values the
-    count pass's EXACT_R-row steps computed, so the same decisions); no ``_row_dist`` then."""
+    decides the rows with a near element by that same d2 (elementwise the values the count
+    pass's EXACT_R-row steps computed, so the same decisions); no ``_row_dist`` then."""
     pid = tl.program_id(0)
     s, row0, row1, c0, c1, rows, rv = _program_block(pid, S, tab_ptr, BLOCK_N, BLOCK_M)
     r2, ta, ma, slot = _block_terms(r2_ptr, ta_ptr, ma_ptr, rows, rv, S, s)
@@ -600,20 +621,25 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
             if ((tmask >> j) & 1) != 0:
                 cols = m + tl.arange(0, BLOCK_M)
                 cv = cols < c1
-                hit, near_any = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma,
-                                             cols, cv, D, ALL, PREC, NATIVE, EMU_TF32,
-                                             BLOCK_N, BLOCK_M, BLOCK_K)
+                hit, cnt, rnear = _screen_tile(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta,
+                                               ma, cols, cv, D, ALL, PREC, NATIVE, EMU_TF32,
+                                               BLOCK_N, BLOCK_M, BLOCK_K)
                 if FUSED_DIST:
                     d2e = _d2_tile(xa_ptr, xb_ptr, rows, rv, cols, cv, D, False, BLOCK_N,
                                    BLOCK_M)
-                    if near_any:
-                        hit = (rv[:, None] & cv[None, :]) & (d2e <= r2)
+                    exact = (rv[:, None] & cv[None, :]) & (d2e <= r2)
+                    hit = tl.where(rnear[:, None], exact, hit)
                     run += _emit_edges(dst_ptr, src_ptr, dist_ptr, hit, rows, cols, d2e, base,
                                        run, lim)
-                elif near_any:
+                elif _any(rnear):
+                    # the rows without a near element from the screen, the others exactly
+                    # (rows are independent: each writes only its own positions)
+                    run += _emit(dst_ptr, hit & ~rnear[:, None], cols, base, run, lim)
+                    rn = rnear.to(tl.int32)
                     for rr in range(0, BLOCK_N, EXACT_R):
                         srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv,
                                                     r2, D, EXACT_R, BLOCK_M)
+                        sh = sh & (_pick(rn, rr, EXACT_R, BLOCK_N) > 0)[:, None]
                         sslot = srows * S + s
                         sincl = tl.load(incl_ptr + sslot, mask=srv, other=0)
                         sbase = sincl - tl.load(cnt_ptr + sslot, mask=srv, other=0)
@@ -641,17 +667,21 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
     one loop over (tile, K chunk), so that Triton's pipeliner, which pipelines innermost loops
     only, keeps the next tile's first chunks in flight while a tile is classified (in
     _screen_pass each tile's K loop, 8 chunks at D = 240, starts with an empty pipeline). The
-    loop must hold no inner loop: a tile with a near element only sets its bit in ``nmask``
-    there and adds nothing; after the loop those tiles are counted by the exact branch, and
-    tiles from the 64th on by _screen_pass's own per-tile code (they share tmask bit 63).
-    Same tiles, same products in the same order (tl.dot over the same K chunks), same
-    decisions: counts and tmask equal _screen_pass's."""
+    loop must hold no inner loop: a row with a near element in a tile only sets the tile's bit
+    in its ``nmask_r`` there and adds nothing; after the loop those rows of those tiles are
+    counted by the exact branch, and tiles from the 64th on by _screen_pass's own per-tile
+    code (they share tmask bit 63). The tile masks are kept per row and OR-ed over the rows
+    once at the end: nothing in the loop reduces across the warps. Same tiles, same products
+    in the same order (tl.dot over the same K chunks), same decisions: counts and tmask equal
+    _screen_pass's."""
     pid = tl.program_id(0)
     s, row0, row1, c0, c1, rows, rv = _program_block(pid, S, tab_ptr, BLOCK_N, BLOCK_M)
     r2, ta, ma, slot = _block_terms(r2_ptr, ta_ptr, ma_ptr, rows, rv, S, s)
     run = tl.zeros([BLOCK_N], tl.int32)
-    tmask = (pid * 0).to(tl.int64)
-    nmask = (pid * 0).to(tl.int64)
+    # per row: the tiles where it has hits (tmask_r) and where it has a near element (nmask_r),
+    # OR-ed over the rows once after the loop, not per tile
+    tmask_r = tl.zeros([BLOCK_N], tl.int64)
+    nmask_r = tl.zeros([BLOCK_N], tl.int64)
     ntiles = tl.where(row1 > row0, tl.maximum(tl.cdiv(c1 - c0, BLOCK_M), 0), 0)
     nflat = tl.minimum(ntiles, 63)
     KS = tl.cdiv(D, BLOCK_K)
@@ -681,21 +711,23 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
         b = tl.load(xb_ptr + (b_off + k), mask=km[:, None], other=0.0)
         acc = _dot_step(a, b, acc, PREC, NATIVE, EMU_TF32)
         if k + BLOCK_K >= D:  # the tile's last chunk: classify it (as _screen_tile does)
-            hit, near_any = _classify(acc, tb_ptr, mb_ptr, ta, ma, cols, cols < c1)
-            cnt = tl.where(near_any, 0, tl.sum(hit.to(tl.int32), axis=1))
-            run += cnt
+            hit, cnt, rnear = _classify(acc, tb_ptr, mb_ptr, ta, ma, cols, cols < c1)
+            run += tl.where(rnear, 0, cnt)
             bit = (pid * 0 + 1).to(tl.int64) << t.to(tl.int64)
-            tmask = tmask | tl.where(tl.sum(cnt, axis=0) > 0, bit, 0)
-            nmask = nmask | tl.where(near_any, bit, 0)
+            tmask_r = tmask_r | tl.where(rnear | (cnt == 0), 0, bit)
+            nmask_r = nmask_r | tl.where(rnear, bit, 0)
             acc = tl.zeros([BLOCK_N, BLOCK_M], tl.float32)
-    for t in range(0, 63):  # the near tiles, decided exactly
+    nmask = tl.reduce(nmask_r, 0, _or)
+    for t in range(0, 63):  # the rows with a near element, decided exactly
         if ((nmask >> t) & 1) != 0:
             cols = c0 + t * BLOCK_M + jj
             cv = cols < c1
             cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R, BLOCK_N,
                                BLOCK_M)
+            cnt = tl.where(((nmask_r >> t) & 1) != 0, cnt, 0)
             run += cnt
-            tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << t)
+            tmask_r = tmask_r | tl.where(cnt > 0, (pid * 0 + 1).to(tl.int64) << t, 0)
+    tmask = tl.reduce(tmask_r, 0, _or)
     # tiles 63 .. (they share bit 63): the per-tile code of _screen_pass
     run, tmask = _count_tiles(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, row0, row1,
                               c0 + 63 * BLOCK_M, c0, c1, r2, D, run, tmask, False, PREC,
