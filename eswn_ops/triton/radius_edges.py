@@ -907,7 +907,11 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
         # ops and one copy, instead of ~20 kernel launches the count pass would wait for.
         tab, G = _block_table(*_host_offsets(ptr_a, ptr_b, NA, NB), NA, NB, BN)
         if dev.type == "cuda":
-            tab = tab.pin_memory().to(dev, non_blocking=True)
+            # into a pinned block of the caching host allocator, then one async copy; not
+            # tab.pin_memory(), whose is_pinned() query of the driver and separate staging
+            # cost ~28 us of GPU idle a call on the H100 host (trace, 2026-12-24)
+            pinned = torch.empty(tab.shape, dtype=torch.int64, pin_memory=True)
+            tab = pinned.copy_(tab).to(dev, non_blocking=True)
         else:
             tab = tab.to(dev)
         tmask = torch.empty(G * S, dtype=torch.int64, device=dev)
