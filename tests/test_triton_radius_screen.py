@@ -284,13 +284,60 @@ def test_margin_constants():
     assert abs((k_tf + 2 * c_tf) - 8.3e-3) < 2e-4
 
 
-def test_block_table_rows():
-    """The host-built table: BN-row blocks per pair, none for a pair without A or B rows, the
-    padding rows past the real blocks empty with no columns (a program there does nothing)."""
-    import numpy as np
+def _table(pa, pb, NA, NB, BN):
+    """The block table by _block_table_kernel (on DEV), as a list of rows, and G."""
+    B = len(pa) - 1
+    G = -(-NA // BN) + B
+    tab = torch.full((4 * G + B,), -7, dtype=torch.int64, device=DEV)
+    pa_t = torch.tensor(pa, device=DEV)
+    pb_t = torch.tensor(pb, device=DEV, dtype=torch.int32)  # int32 offsets too
+    RE._block_table_kernel[(1,)](pa_t, pb_t, tab, B, NA, NB, G, BN=BN, CHUNK=4,
+                                  LOG=max(1, B.bit_length()))
+    return tab[:4 * G].reshape(G, 4).tolist(), G
 
-    pa = np.array([0, 5, 5, 9, 11], np.int64)  # pair 1 has no A rows
-    pb = np.array([0, 3, 7, 7, 12], np.int64)  # pair 2 has no B rows
-    tab, G = RE._block_table(pa, pb, 11, 12, 4)
-    assert G == 3 + 4 and tuple(tab.shape) == (G, 4) and tab.dtype == torch.int64
-    assert tab.tolist() == [[0, 5, 0, 3], [4, 5, 0, 3], [9, 11, 7, 12]] + [[0, 0, 0, 0]] * 4
+
+def test_block_table_rows():
+    """The table the count pass reads: BN-row blocks per pair, none for a pair without A or B
+    rows, the padding rows past the real blocks empty with no columns (a program there does
+    nothing); several chunks of pairs and of blocks (CHUNK = 4 here)."""
+    pa = [0, 5, 5, 9, 11]  # pair 1 has no A rows
+    pb = [0, 3, 7, 7, 12]  # pair 2 has no B rows
+    tab, G = _table(pa, pb, 11, 12, 4)
+    assert G == 3 + 4
+    assert tab == [[0, 5, 0, 3], [4, 5, 0, 3], [9, 11, 7, 12]] + [[0, 0, 0, 0]] * 4
+    pa = [0, 9, 9, 10, 30, 30, 31]
+    pb = [0, 2, 4, 6, 8, 10, 12]
+    tab, G = _table(pa, pb, 31, 12, 4)
+    want = [[0, 9, 0, 2], [4, 9, 0, 2], [8, 9, 0, 2], [9, 10, 4, 6]]
+    want += [[r, 30, 6, 8] for r in (10, 14, 18, 22, 26)] + [[30, 31, 10, 12]]
+    assert tab == want + [[0, 0, 0, 0]] * (G - len(want))
+
+
+@pytest.mark.parametrize("pa,pb", [([0, 40, 3, 11], [0, 2, 1, 12]),
+                                   ([5, -3, 90, 11], [0, 12, 0, 99]),
+                                   ([0, 11, 11, 11], [0, 0, 0, 0])])
+def test_block_table_bad_offsets_stay_inside(pa, pb):
+    """Unchecked offsets (the host checks them only at the op's host read, after the count
+    pass): whatever they hold, every block lies inside xa's rows and its columns inside xb's,
+    and the table has its G rows only."""
+    NA, NB, BN = 11, 12, 4
+    tab, G = _table(pa, pb, NA, NB, BN)
+    assert len(tab) == G
+    for row0, row1, lo, hi in tab:
+        assert 0 <= row0 <= NA and 0 <= row1 <= NA and 0 <= lo <= hi <= NB
+
+
+def test_bad_offsets_raise_before_outputs():
+    """The screened op reads and checks the offsets with the edge total: the public messages."""
+    gen = torch.Generator().manual_seed(3)
+    xa, xb, pa, pb = pairs_case(gen, [5, 6], [7, 4], 5)
+    bad = pa.clone()
+    bad[1] = 9  # 0, 9, 11: still ends at the row count, but pair 0 claims 9 rows
+    bad2 = torch.tensor([0, 8, 6], dtype=pa.dtype, device=pa.device)  # decreasing
+    with pytest.raises(ValueError, match="ptr_a"):
+        T.radius_edges(xa, xb, bad2, pb, 1.0)
+    with pytest.raises(ValueError, match="ptr_b"):
+        T.radius_edges(xa, xb, pa, torch.tensor([0, 4, 9], device=pb.device), 1.0)
+    got = T.radius_edges(xa, xb, bad, pb, 2.0)  # valid offsets: another split of the rows
+    want = R.radius_edges(xa, xb, bad, pb, 2.0)
+    _edge_sets_agree(got, want, xa, xb, 2.0)

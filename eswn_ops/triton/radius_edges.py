@@ -2,23 +2,25 @@
 
 Forward, fp32 / fp16 / bf16 inputs without max_neighbors: tensor-core screen + exact band
 ------------------------------------------------------------------------------------------
-(never an N x M buffer; two host reads, as the CUDA op: the offsets, then the edge total;
+(never an N x M buffer; one host read: the offsets with the edge total (the CUDA op: two);
 src/dst identical to the direct-difference kernels further below, see "Exactness";
 CONFIG["screen"] = False restores those for every dtype)
 
 Every path reads ptr_a / ptr_b to the host in one copy and checks them there (first 0,
-non-decreasing, last = the row count) before anything depends on them, raising the public
-wrapper's ValueError, which leaves their values to this op; the screened path does it after
-launching the row terms (step 0), which need no offsets, so the read waits on GPU work.
+non-decreasing, last = the row count), raising the public wrapper's ValueError, which leaves
+their values to this op, before any output exists. The direct-difference path reads them
+before anything depends on them; the screened path reads them with the edge total (step 2),
+its one host read: its kernels take the offsets unchecked, clamped into the rows of xa / xb
+wherever they index, so that nothing before the count pass waits for the host.
 
 0. ``_row_terms`` (one read of xa, one of xb): per row na = |a|^2 (fp32 direct sum of
    squares), ta = na - r2, the row's share of the margin ma = K0 + C na (below), and a
    non-finite flag (replaces torch isfinite().any()); for B: tb = nb, mb = C nb. A row with
    |x|^2 > ~FLT_MAX/4 (or NaN) gets m = +inf: always decided exactly, so the screen's
-   arithmetic cannot overflow unnoticed. A block table (numpy, on the host copy of the
-   offsets, then one copy to the device) cuts every pair's A rows into blocks of BLOCK_N rows
-   that never straddle two pairs (at most cdiv(NA, BLOCK_N) + B blocks: a bound known on the
-   host); each has its pair's B range.
+   arithmetic cannot overflow unnoticed. A block table (``_block_table_kernel``, one
+   program, on the device) cuts every pair's A rows into blocks of BLOCK_N rows that never
+   straddle two pairs (at most cdiv(NA, BLOCK_N) + B blocks: a bound known on the host);
+   each has its pair's B range.
 1. ``_screen_pass`` FILL=False, 1-D grid of blocks x S column parts: program (p, s) takes
    block p and the s-th of S equal parts (multiples of BLOCK_M columns) of its pair's B
    range; S = clamp(cdiv(NB / B, chunk_m), 1, max_parts) from host sizes only. Per
@@ -41,8 +43,9 @@ launching the row terms (step 0), which need no offsets, so the read waits on GP
    ``_screen_count_flat`` instead: the same tiles and decisions, its first 63 tiles as one
    (tile, K chunk) loop that Triton pipelines across tiles; same counts and mask.
 2. incl = cumsum(counts flattened row-major) (torch): (row, part) owns output positions
-   [incl - count, incl). The second host read fetches the total with the two non-finite flags;
-   errors (non-finite xa / xb, max_edges exceeded) are raised before src/dst/dist exist.
+   [incl - count, incl). The host read fetches the offsets, the total and the two
+   non-finite flags; errors (bad offsets, non-finite xa / xb, max_edges exceeded) are raised
+   before src/dst/dist exist.
 3. ``_screen_pass`` FILL=True: the same grid; recomputes only the tiles whose bit is set,
    with the same tile code (so the same decisions), and writes dst of each hit at
    incl - count + running count + rank in the tile row: canonical (src, dst) order, no sort,
@@ -161,7 +164,6 @@ import math
 import struct
 from typing import Tuple
 
-import numpy as np
 import torch
 import triton
 import triton.language as tl
@@ -764,18 +766,85 @@ def _row_dist(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, NB,
         tl.store(src_ptr + e, n + tl.zeros([BLOCK_E], tl.int64), mask=em)
 
 
-def _host_offsets(ptr_a: Tensor, ptr_b: Tensor, NA: int, NB: int):
-    """ptr_a / ptr_b on the host as int64 numpy arrays (one read for both, as the CUDA op
-    reads them), checked there with the public wrapper's value checks (first 0,
-    non-decreasing, last = the row count), whatever the caller trusts. numpy, not torch:
-    each torch op on a small CPU tensor costs ~3-10 us of dispatch, and this path (with the
-    block table below) runs while the GPU waits for the count pass."""
+@triton.jit
+def _clamped_pairs(pa_ptr, pb_ptr, b, bm, NA, NB, BN: tl.constexpr):
+    """(a0, a1, q0, q1, nblk) of pairs b: their A rows [a0, a1) and B rows [q0, q1), clamped
+    into [0, NA] / [0, NB] and non-decreasing within a pair, and their block count."""
+    a0 = tl.minimum(tl.maximum(tl.load(pa_ptr + b, mask=bm, other=0).to(tl.int64), 0), NA)
+    a1 = tl.minimum(tl.maximum(tl.load(pa_ptr + b + 1, mask=bm, other=0).to(tl.int64), a0), NA)
+    q0 = tl.minimum(tl.maximum(tl.load(pb_ptr + b, mask=bm, other=0).to(tl.int64), 0), NB)
+    q1 = tl.minimum(tl.maximum(tl.load(pb_ptr + b + 1, mask=bm, other=0).to(tl.int64), q0), NB)
+    nblk = tl.where(bm & (q1 > q0), (a1 - a0 + BN - 1) // BN, 0)
+    return a0, a1, q0, q1, nblk
+
+
+@triton.jit
+def _block_table_kernel(pa_ptr, pb_ptr, tab_ptr, B, NA, NB, G, BN: tl.constexpr,
+                        CHUNK: tl.constexpr, LOG: tl.constexpr):
+    """The block table on the device, one program: tab[g] = [row0, row1, lo, hi] for the G
+    rows of tab, then the pairs' inclusive block-count sums at tab + 4 G (scratch). Block g
+    belongs to the first pair b with cum[b] > g (a binary search of LOG >= bit_length(B)
+    steps); past the last real block the rows are all 0 (no rows, no columns). The offsets
+    are read as they are, unchecked (the host checks them at the op's one host read, before
+    any output exists), so every value is clamped into xa's / xb's rows first: whatever the
+    offsets hold, every block lies inside xa and its columns inside xb, and at most G blocks
+    are written."""
+    cum_ptr = tab_ptr + 4 * G
+    carry = tl.zeros([1], tl.int64)
+    for b0 in range(0, B, CHUNK):
+        b = b0 + tl.arange(0, CHUNK)
+        bm = b < B
+        a0, a1, q0, q1, nblk = _clamped_pairs(pa_ptr, pb_ptr, b, bm, NA, NB, BN)
+        tl.store(cum_ptr + b, tl.cumsum(nblk, 0) + tl.sum(carry, 0), mask=bm)
+        carry += tl.sum(nblk, 0)
+    tl.debug_barrier()  # the sums are read back below by other threads of this program
+    for g0 in range(0, G, CHUNK):
+        g = g0 + tl.arange(0, CHUNK)
+        gm = g < G
+        lo = tl.zeros([CHUNK], tl.int64)
+        hi = lo + B
+        for _ in tl.static_range(LOG):
+            act = lo < hi
+            mid = (lo + hi) // 2
+            le = tl.load(cum_ptr + mid, mask=act, other=0) <= g
+            lo = tl.where(act & le, mid + 1, lo)
+            hi = tl.where(act & ~le, mid, hi)
+        real = gm & (lo < B)
+        a0, a1, q0, q1, nblk = _clamped_pairs(pa_ptr, pb_ptr, lo, real, NA, NB, BN)
+        first = tl.load(cum_ptr + lo, mask=real, other=0) - nblk
+        row0 = tl.where(real, a0 + (g - first) * BN, 0)
+        tl.store(tab_ptr + g * 4, row0, mask=gm)
+        tl.store(tab_ptr + g * 4 + 1, tl.where(real, a1, 0), mask=gm)
+        tl.store(tab_ptr + g * 4 + 2, tl.where(real, q0, 0), mask=gm)
+        tl.store(tab_ptr + g * 4 + 3, tl.where(real, q1, 0), mask=gm)
+
+
+def _read_offsets(ptr_a: Tensor, ptr_b: Tensor, *extra: Tensor):
+    """ptr_a / ptr_b (and the int64 scalars ``extra``) on the host in one read: int64 numpy
+    arrays (pa, pb, extra values)."""
     n = ptr_a.numel()
-    h = torch.cat([ptr_a.to(torch.int64), ptr_b.to(torch.int64)]).cpu().numpy()
-    pa, pb = h[:n], h[n:]
+    parts = [ptr_a.to(torch.int64), ptr_b.to(torch.int64)]
+    if extra:
+        parts.append(torch.stack(extra))
+    h = torch.cat(parts).cpu().numpy()
+    return h[:n], h[n:2 * n], h[2 * n:]
+
+
+def _check_offsets(pa, pb, NA: int, NB: int) -> None:
+    """The public wrapper's value checks of the host offsets (first 0, non-decreasing, last =
+    the row count), whatever the caller trusts. numpy, not torch: each torch op on a small
+    CPU tensor costs ~3-10 us of dispatch."""
+    n = pa.shape[0]
     for p, rows, name, rows_name in ((pa, NA, "ptr_a", "xa"), (pb, NB, "ptr_b", "xb")):
         if p[0] != 0 or p[-1] != rows or (n > 1 and bool((p[1:] < p[:-1]).any())):
             V.ptr_values(torch.from_numpy(p), rows, name, rows_name)  # raises, with the message
+
+
+def _host_offsets(ptr_a: Tensor, ptr_b: Tensor, NA: int, NB: int):
+    """ptr_a / ptr_b on the host as int64 numpy arrays (one read for both, as the CUDA op
+    reads them), checked (``_check_offsets``)."""
+    pa, pb, _ = _read_offsets(ptr_a, ptr_b)
+    _check_offsets(pa, pb, NA, NB)
     return pa, pb
 
 
@@ -843,27 +912,6 @@ def _use_screen(dtype: torch.dtype, k: int) -> bool:
     return bool(CONFIG["screen"]) and k < 0 and dtype != torch.float64
 
 
-def _block_table(pa: np.ndarray, pb: np.ndarray, NA: int, NB: int, BN: int):
-    """(G, 4) int64 [row0, row1, lo, hi] of the row blocks (pair-aligned, BN rows at most;
-    row1 = the pair's last row + 1, lo / hi = its B range; G = cdiv(NA, BN) + B is a host bound,
-    the rows past the real blocks are all 0: empty, no columns), from the host offsets, in
-    numpy (~12 small ops, ~20 us, against ~300 us for the same in torch ops on CPU tensors).
-    The offsets are the ones _host_offsets has checked (0 first, non-decreasing, the row
-    count last), so every block lies inside xa and its columns inside xb."""
-    B = pa.shape[0] - 1
-    nblk = np.where(pb[1:] > pb[:-1], (pa[1:] - pa[:-1] + BN - 1) // BN, 0)
-    G = cdiv(NA, BN) + B
-    pair = np.repeat(np.arange(B), nblk)  # the pair of each real block (sum(nblk) <= G)
-    n = pair.shape[0]
-    within = np.arange(n) - (np.cumsum(nblk) - nblk)[pair]
-    tab = np.zeros((G, 4), np.int64)
-    tab[:n, 0] = pa[pair] + within * BN
-    tab[:n, 1] = pa[pair + 1]
-    tab[:n, 2] = pb[pair]
-    tab[:n, 3] = pb[pair + 1]
-    return torch.from_numpy(tab), G
-
-
 def _row_terms_of(x: Tensor, sub: float, k: float, c: float):
     N, D = x.shape
     t = torch.empty(N, dtype=torch.float32, device=x.device)
@@ -902,18 +950,14 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
         r2 = torch.full((1,), r2h, dtype=torch.float32, device=dev)  # r*r > FLT_MAX: inf
         S = max(1, min(int(cfg["max_parts"]), cdiv(cdiv(NB, B), int(cfg["chunk_m"]))))
         counts = torch.zeros(NA * S, dtype=torch.int32, device=dev)
-        # The offsets' host read (and their checks) only now: it waits for the row terms,
-        # which keep the GPU busy meanwhile. The block table from that host copy: ~12 numpy
-        # ops and one copy, instead of ~20 kernel launches the count pass would wait for.
-        tab, G = _block_table(*_host_offsets(ptr_a, ptr_b, NA, NB), NA, NB, BN)
-        if dev.type == "cuda":
-            # into a pinned block of the caching host allocator, then one async copy; not
-            # tab.pin_memory(), whose is_pinned() query of the driver and separate staging
-            # cost ~28 us of GPU idle a call on the H100 host (trace, 2026-12-24)
-            pinned = torch.empty(tab.shape, dtype=torch.int64, pin_memory=True)
-            tab = pinned.copy_(tab).to(dev, non_blocking=True)
-        else:
-            tab = tab.to(dev)
+        # The block table on the device, from the offsets as they are (clamped into the rows
+        # there), so that nothing before the count pass waits for the host: the offsets are
+        # read and checked with the edge total, at the op's one host read. (Built on the host
+        # from a first read until 2026-12-24: the GPU idled from that read to the count pass.)
+        G = cdiv(NA, BN) + B  # a bound on the blocks: at most cdiv(na, BN) + 1 per pair
+        tab = torch.empty(4 * G + B, dtype=torch.int64, device=dev)  # + the pairs' sums
+        launcher(_block_table_kernel)[(1,)](ptr_a, ptr_b, tab, B, NA, NB, G, BN=BN,
+                                            CHUNK=1024, LOG=max(1, B.bit_length()))
         tmask = torch.empty(G * S, dtype=torch.int64, device=dev)
         check = bool(cfg["check_fill"])
         fused = bool(cfg["fuse_dist"]) and BN * BM <= 8192
@@ -935,7 +979,8 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
                 tmask, D, S, 0, FILL=False, **kw)
         incl = torch.cumsum(counts, 0, dtype=torch.int64)
         flags = [bad_a.max().to(torch.int64), bad_b.max().to(torch.int64), incl[-1]]
-    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev)
+    total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev,
+                                               (ptr_a, ptr_b, NA, NB) if launch else None)
     if total > 0:
         fcnt = torch.zeros_like(counts) if check else counts
         launcher(_screen_pass)[grid](
@@ -951,11 +996,19 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
     return src, dst, dist
 
 
-def _sync_and_allocate(flags, max_edges, dtype, dev):
-    """The op's second host synchronisation (the first reads the offsets): ``flags`` = [xa
-    non-finite, xb non-finite, edge count] (device scalars); raises the input errors and the
-    max_edges error before allocating, then allocates (src, dst, dist)."""
-    bad_a, bad_b, total = torch.stack(flags).tolist()
+def _sync_and_allocate(flags, max_edges, dtype, dev, offsets=None):
+    """The op's host read that sizes the output: ``flags`` = [xa non-finite, xb non-finite,
+    edge count] (device scalars), and with ``offsets`` = (ptr_a, ptr_b, NA, NB) the offsets in
+    the same read, checked first (the screened path, whose kernels took them unchecked);
+    raises the input errors and the max_edges error before allocating, then allocates (src,
+    dst, dist)."""
+    if offsets is None:
+        bad_a, bad_b, total = torch.stack(flags).tolist()
+    else:
+        ptr_a, ptr_b, NA, NB = offsets
+        pa, pb, h = _read_offsets(ptr_a, ptr_b, *flags)
+        _check_offsets(pa, pb, NA, NB)
+        bad_a, bad_b, total = (int(v) for v in h)
     if bad_a:
         raise ValueError("radius_edges: xa contains non-finite values (NaN or inf)")
     if bad_b:
