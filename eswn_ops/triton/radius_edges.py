@@ -374,11 +374,13 @@ def _dist_grad(g_ptr, xs_ptr, xo_ptr, oidx_ptr, dist_ptr, gptr_ptr, order_ptr, o
 # screened path (fp32 / fp16 / bf16, max_neighbors = None)
 # ----------------------------------------------------------------------------------------
 @triton.jit
-def _row_terms(x_ptr, t_ptr, m_ptr, bad_ptr, N, D, SUB, K, C,
+def _row_terms(x_ptr, t_ptr, m_ptr, flag_ptr, N, D, SUB, K, C,
                BLOCK_R: tl.constexpr, BLOCK_D: tl.constexpr):
     """Per row: n2 = fp32 sum of squares; t = n2 - SUB; m = K + C n2 (the row's share of the
     margin; +inf when n2 > 8.5e37 ~ FLT_MAX / 4 or NaN: then e cannot overflow unnoticed,
-    such rows always take the exact branch); bad = any non-finite entry."""
+    such rows always take the exact branch); *flag = 1 if any entry is non-finite (an atomic
+    max of a program that found one, on a zeroed int64: the same value whatever the order;
+    it replaces a per-row flag and a torch max over it, two launches and ~18 us a call)."""
     rows = tl.program_id(0).to(tl.int64) * BLOCK_R + tl.arange(0, BLOCK_R)
     rm = rows < N
     acc = tl.zeros([BLOCK_R, BLOCK_D], tl.float32)
@@ -393,7 +395,9 @@ def _row_terms(x_ptr, t_ptr, m_ptr, bad_ptr, N, D, SUB, K, C,
     m = tl.where((n2 > 8.5e37) | (n2 != n2), float("inf"), K + C * n2)
     tl.store(t_ptr + rows, n2 - SUB, mask=rm)
     tl.store(m_ptr + rows, m, mask=rm)
-    tl.store(bad_ptr + rows, tl.max(bad, axis=1), mask=rm)
+    nbad = tl.max(tl.max(bad, axis=1), axis=0)
+    if nbad > 0:
+        tl.atomic_max(flag_ptr, nbad.to(tl.int64))
 
 
 @triton.jit
@@ -820,13 +824,10 @@ def _block_table_kernel(pa_ptr, pb_ptr, tab_ptr, B, NA, NB, G, BN: tl.constexpr,
 
 
 def _read_offsets(ptr_a: Tensor, ptr_b: Tensor, *extra: Tensor):
-    """ptr_a / ptr_b (and the int64 scalars ``extra``) on the host in one read: int64 numpy
-    arrays (pa, pb, extra values)."""
+    """ptr_a / ptr_b (and the 1-D int64 tensors ``extra``) on the host in one read (one cat,
+    one copy): int64 numpy arrays (pa, pb, the values of extra in order)."""
     n = ptr_a.numel()
-    parts = [ptr_a.to(torch.int64), ptr_b.to(torch.int64)]
-    if extra:
-        parts.append(torch.stack(extra))
-    h = torch.cat(parts).cpu().numpy()
+    h = torch.cat([ptr_a.to(torch.int64), ptr_b.to(torch.int64), *extra]).cpu().numpy()
     return h[:n], h[n:2 * n], h[2 * n:]
 
 
@@ -912,16 +913,17 @@ def _use_screen(dtype: torch.dtype, k: int) -> bool:
     return bool(CONFIG["screen"]) and k < 0 and dtype != torch.float64
 
 
-def _row_terms_of(x: Tensor, sub: float, k: float, c: float):
+def _row_terms_of(x: Tensor, sub: float, k: float, c: float, flag: Tensor):
+    """(t, m) of x's rows (``_row_terms``); flag (a zeroed int64 element) set to 1 when x
+    holds a non-finite value."""
     N, D = x.shape
     t = torch.empty(N, dtype=torch.float32, device=x.device)
     m = torch.empty(N, dtype=torch.float32, device=x.device)
-    bad = torch.empty(N, dtype=torch.int32, device=x.device)
     BR = CONFIG["norm_block_r"]
     BD = block_c(D, cap=128)
-    launcher(_row_terms)[(cdiv(N, BR),)](x, t, m, bad, N, D, sub, k, c,
+    launcher(_row_terms)[(cdiv(N, BR),)](x, t, m, flag, N, D, sub, k, c,
                                           BLOCK_R=BR, BLOCK_D=BD)
-    return t, m, bad
+    return t, m
 
 
 def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
@@ -945,8 +947,9 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
         r2h = _to_f32(r * r)  # the fp32 r^2 of the comparisons, on the host
         every = math.isinf(r2h)
         K0, C = (0.0, 0.0) if every else _margin_consts(D, xa.dtype, prec, r2h, cfg["margin_scale"])
-        ta, ma, bad_a = _row_terms_of(xa, 0.0 if every else r2h, K0, C)
-        tb, mb, bad_b = _row_terms_of(xb, 0.0, 0.0, C)
+        bad = torch.zeros(2, dtype=torch.int64, device=dev)  # non-finite xa, xb
+        ta, ma = _row_terms_of(xa, 0.0 if every else r2h, K0, C, bad)
+        tb, mb = _row_terms_of(xb, 0.0, 0.0, C, bad[1:])
         r2 = torch.full((1,), r2h, dtype=torch.float32, device=dev)  # r*r > FLT_MAX: inf
         S = max(1, min(int(cfg["max_parts"]), cdiv(cdiv(NB, B), int(cfg["chunk_m"]))))
         counts = torch.zeros(NA * S, dtype=torch.int32, device=dev)
@@ -978,7 +981,7 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
                 xa, xb, ta, ma, tb, mb, tab, r2, counts, tmask, tmask, tmask, tmask, ta,
                 tmask, D, S, 0, FILL=False, **kw)
         incl = torch.cumsum(counts, 0, dtype=torch.int64)
-        flags = [bad_a.max().to(torch.int64), bad_b.max().to(torch.int64), incl[-1]]
+        flags = [bad, incl[-1:]]
     total, src, dst, dist = _sync_and_allocate(flags, max_edges, xa.dtype, dev,
                                                (ptr_a, ptr_b, NA, NB) if launch else None)
     if total > 0:
@@ -998,10 +1001,10 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
 
 def _sync_and_allocate(flags, max_edges, dtype, dev, offsets=None):
     """The op's host read that sizes the output: ``flags`` = [xa non-finite, xb non-finite,
-    edge count] (device scalars), and with ``offsets`` = (ptr_a, ptr_b, NA, NB) the offsets in
-    the same read, checked first (the screened path, whose kernels took them unchecked);
-    raises the input errors and the max_edges error before allocating, then allocates (src,
-    dst, dist)."""
+    edge count] (device int64 scalars; with ``offsets``, int64 vectors holding those three in
+    order), and with ``offsets`` = (ptr_a, ptr_b, NA, NB) the offsets in the same read,
+    checked first (the screened path, whose kernels took them unchecked); raises the input
+    errors and the max_edges error before allocating, then allocates (src, dst, dist)."""
     if offsets is None:
         bad_a, bad_b, total = torch.stack(flags).tolist()
     else:
