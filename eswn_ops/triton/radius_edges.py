@@ -563,14 +563,20 @@ def _block_terms(r2_ptr, ta_ptr, ma_ptr, rows, rv, S, s):
 
 
 @triton.jit
-def _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R: tl.constexpr,
+def _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, sel, EXACT_R: tl.constexpr,
                  BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr):
-    """Hits per row of the block in one tile, decided by the exact branch."""
+    """Hits per row of the block in one tile, decided by the exact branch, for the rows with
+    sel (bool [BLOCK_N]); 0 for the others. A step of EXACT_R rows none of which is selected
+    is skipped (its 240-step d loop is most of a near tile's cost)."""
     cnt = tl.zeros([BLOCK_N], tl.int32)
+    sn = sel.to(tl.int32)
     for rr in range(0, BLOCK_N, EXACT_R):
-        srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv, r2, D,
-                                    EXACT_R, BLOCK_M)
-        cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
+        ssel = _pick(sn, rr, EXACT_R, BLOCK_N) > 0
+        if _any(ssel):
+            srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv, r2, D,
+                                        EXACT_R, BLOCK_M)
+            sh = sh & ssel[:, None]
+            cnt += _spread(tl.sum(sh.to(tl.int32), axis=1), rr, EXACT_R, BLOCK_N)
     return cnt
 
 
@@ -590,7 +596,7 @@ def _count_tiles(xa_ptr, xb_ptr, tb_ptr, mb_ptr, rows, rv, ta, ma, row0, row1, m
                                        BLOCK_N, BLOCK_M, BLOCK_K)
         if _any(rnear):
             cnt = tl.where(rnear, _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D,
-                                               EXACT_R, BLOCK_N, BLOCK_M), cnt)
+                                               rnear, EXACT_R, BLOCK_N, BLOCK_M), cnt)
         run += cnt
         j = tl.minimum((m - c0) // BLOCK_M, 63)
         tmask = tmask | ((tl.sum(cnt, axis=0) > 0).to(tl.int64) << j)
@@ -643,15 +649,17 @@ def _screen_pass(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, r2_ptr
                     run += _emit(dst_ptr, hit & ~rnear[:, None], cols, base, run, lim)
                     rn = rnear.to(tl.int32)
                     for rr in range(0, BLOCK_N, EXACT_R):
-                        srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols, cv,
-                                                    r2, D, EXACT_R, BLOCK_M)
-                        sh = sh & (_pick(rn, rr, EXACT_R, BLOCK_N) > 0)[:, None]
-                        sslot = srows * S + s
-                        sincl = tl.load(incl_ptr + sslot, mask=srv, other=0)
-                        sbase = sincl - tl.load(cnt_ptr + sslot, mask=srv, other=0)
-                        n = _emit(dst_ptr, sh, cols, sbase, _pick(run, rr, EXACT_R, BLOCK_N),
-                                  tl.minimum(sincl, TOTAL))
-                        run += _spread(n, rr, EXACT_R, BLOCK_N)
+                        ssel = _pick(rn, rr, EXACT_R, BLOCK_N) > 0
+                        if _any(ssel):  # (as _exact_count: a step without such rows is skipped)
+                            srows, srv, sh = _exact_sub(xa_ptr, xb_ptr, row0, row1, rr, cols,
+                                                        cv, r2, D, EXACT_R, BLOCK_M)
+                            sh = sh & ssel[:, None]
+                            sslot = srows * S + s
+                            sincl = tl.load(incl_ptr + sslot, mask=srv, other=0)
+                            sbase = sincl - tl.load(cnt_ptr + sslot, mask=srv, other=0)
+                            n = _emit(dst_ptr, sh, cols, sbase,
+                                      _pick(run, rr, EXACT_R, BLOCK_N), tl.minimum(sincl, TOTAL))
+                            run += _spread(n, rr, EXACT_R, BLOCK_N)
                 else:
                     run += _emit(dst_ptr, hit, cols, base, run, lim)
         if CHECK:  # debugging: the hits the fill found per (row, part)
@@ -728,9 +736,9 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
         if ((nmask >> t) & 1) != 0:
             cols = c0 + t * BLOCK_M + jj
             cv = cols < c1
-            cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, EXACT_R, BLOCK_N,
-                               BLOCK_M)
-            cnt = tl.where(((nmask_r >> t) & 1) != 0, cnt, 0)
+            sel = ((nmask_r >> t) & 1) != 0
+            cnt = _exact_count(xa_ptr, xb_ptr, row0, row1, cols, cv, r2, D, sel, EXACT_R,
+                               BLOCK_N, BLOCK_M)
             run += cnt
             tmask_r = tmask_r | tl.where(cnt > 0, (pid * 0 + 1).to(tl.int64) << t, 0)
     tmask = tl.reduce(tmask_r, 0, _or)
