@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gzip
 import json
 import os
 import sys
@@ -136,21 +137,29 @@ def main(argv=None):
             be, fn = runs[r_["variant"]]
             try:
                 # the package's variants with their host ops, for where the GPU waits
-                trace = None if be is None else os.path.join(args.out, "radius_trace.json")
+                trace = None if be is None else os.path.join(
+                    args.out, f"radius_trace_{len([q for q in rows if 'kernel_us' in q])}.json")
                 with eswn_ops.backend(be) if be else contextlib.nullcontext():
                     kt, wall = kernel_times(fn, trace=trace)
             except Exception as exc:  # pragma: no cover - profiler trouble on the card
                 print(f"\n--- {r_['variant']}: profile failed: {type(exc).__name__}: {exc}")
                 continue
             r_["kernel_us"], r_["profiled_wall_ms"] = kt, wall
-            print(f"\n--- {r_['variant']}: kernels {sum(kt.values()) / 1e3:.3f} ms of GPU time "
-                  f"in {wall:.3f} ms wall per call")
+            # "ProfilerStep*" holds the step's GPU span (first kernel to last, gaps included),
+            # not GPU time: kept apart from the kernels' sum
+            span = kt.get("ProfilerStep*", 0.0)
+            busy = sum(v for k, v in kt.items() if k != "ProfilerStep*" and not k.startswith(
+                ("aten::", "eswn_ops::")))
+            print(f"\n--- {r_['variant']}: kernels and copies {busy / 1e3:.3f} ms of GPU time, "
+                  f"step span {span / 1e3:.3f} ms, {wall:.3f} ms wall per call")
             for name, us in sorted(kt.items(), key=lambda kv: -kv[1])[:10]:
                 print(f"  {us:>9.1f} us  {name[:90]}")
             if trace:  # three calls in the timeline: the figures are for all three
                 from benchmarks.trace_gaps import report
 
                 print(report(trace, rows=8))
+                with open(trace, "rb") as src, gzip.open(trace + ".gz", "wb") as dst:
+                    dst.write(src.read())  # kept for a closer look (the device returns it)
                 os.remove(trace)
     with open(os.path.join(args.out, "radius_gpu.json"), "w") as fh:
         json.dump(dict(meta=m, r=r, rows=rows), fh, indent=1)
