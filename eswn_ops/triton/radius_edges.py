@@ -50,15 +50,16 @@ wherever they index, so that nothing before the count pass waits for the host.
    with the same tile code (so the same decisions), and writes dst of each hit at
    incl - count + running count + rank in the tile row: canonical (src, dst) order, no sort,
    no atomics. (On clustered data the hits sit in few tiles, so this pass is cheap.)
-   With tiles of at most 8,192 elements (the default 64 x 64; CONFIG["fuse_dist"]) the fill
+   With CONFIG["fuse_dist"] (off by default: on the H100, 2026-12-24, this fill took 451 us
+   against 192 + 205 for the fill and step 4) and tiles of at most 8,192 elements the fill
    also writes src and dist: per tile with hits it computes the direct-difference d2 of the
    whole tile with ``_d2_tile`` (the exact branch's loop: the same fp32 values the exact
    kernels compute, so dist is theirs bit for bit), dist = sqrt_rn(d2) cast to the input
-   dtype, and decides a near tile by that d2 for all its rows at once. Each B row is then
+   dtype, and decides the rows with a near element by that d2. Each B row is then
    read once per tile rather than once per edge: at B = 8, N = M = 4096, D = 240, the
    separate pass below moved 1.05 M x 960 B = 1.0 GB through L2 in 205 us (H100,
    2026-12-24), while the ~512 tiles holding the hits read 512 x 2 x 64 rows x 960 B = 63 MB.
-4. Larger tiles: ``_row_dist``, a program per A row: src = row and dist = sqrt_rn(fp32
+4. ``_row_dist``, a program per 4 consecutive A rows: src = row and dist = sqrt_rn(fp32
    sum_d (xa[src, d] - xb[dst, d])^2), summed as a [BLOCK_E, BLOCK_D] tile (so in another
    order than the d loop: it may differ from the old kernels' dist in the last bit), cast
    to the input dtype.
@@ -201,6 +202,7 @@ CONFIG = {
     "max_parts": 64,           # cap on S (counts are NA x S int32)
     "norm_block_r": 16,        # _row_terms rows per program
     "fuse_dist": False,        # the fill writes src / dist (tiles <= 8,192 elements; slower)
+    "dist_rows": 4,            # _row_dist A rows per program (one after the other)
     "dist_block_e": 32,        # _row_dist edges per step (tiles of more than 8,192 elements)
     "dist_block_d": 128,       # _row_dist feature block (cap)
 }
@@ -751,13 +753,27 @@ def _screen_count_flat(xa_ptr, xb_ptr, ta_ptr, ma_ptr, tb_ptr, mb_ptr, tab_ptr, 
 
 
 @triton.jit
-def _row_dist(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, NB, D, S, TOTAL,
-              BLOCK_E: tl.constexpr, BLOCK_D: tl.constexpr):
-    """Program per A row n: its edges [start, end) (from the per-(row, part) offsets) get
-    src = n and dist = sqrt_rn(fp32 sum_d (xa[n, d] - xb[dst, d])^2)."""
-    n = tl.program_id(0).to(tl.int64)
-    start = tl.load(incl_ptr + n * S) - tl.load(cnt_ptr + n * S)
-    end = tl.minimum(tl.load(incl_ptr + n * S + S - 1), TOTAL)
+def _row_dist(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, NA, NB, D, S,
+              TOTAL, ROWS: tl.constexpr, BLOCK_E: tl.constexpr, BLOCK_D: tl.constexpr):
+    """Program per ROWS consecutive A rows, one after the other: row n's edges [start, end)
+    (from the per-(row, part) offsets) get src = n and dist = sqrt_rn(fp32 sum_d (xa[n, d] -
+    xb[dst, d])^2). Why several rows a program: neighbouring A rows (one cluster) share most
+    of their B rows, which the next row then finds in L1; with a program per row, 1.05 M
+    edges x 960 B went through L2 (205 us on the H100, 2026-12-24, about its L2 rate)."""
+    for i in range(ROWS):
+        _row_dist_one(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr,
+                      tl.program_id(0).to(tl.int64) * ROWS + i, NA, NB, D, S, TOTAL,
+                      BLOCK_E, BLOCK_D)
+
+
+@triton.jit
+def _row_dist_one(xa_ptr, xb_ptr, cnt_ptr, incl_ptr, dst_ptr, src_ptr, dist_ptr, n, NA, NB, D,
+                  S, TOTAL, BLOCK_E: tl.constexpr, BLOCK_D: tl.constexpr):
+    """_row_dist for row n (nothing for n >= NA)."""
+    ok = n < NA
+    start = tl.load(incl_ptr + n * S, mask=ok, other=0) - tl.load(cnt_ptr + n * S, mask=ok,
+                                                                   other=0)
+    end = tl.minimum(tl.load(incl_ptr + n * S + S - 1, mask=ok, other=0), TOTAL)
     start = tl.maximum(tl.minimum(start, end), 0)
     for e0 in range(start, end, BLOCK_E):
         e = e0 + tl.arange(0, BLOCK_E)
@@ -1001,8 +1017,9 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
             raise RuntimeError("radius_edges: the fill pass found other hits than the count "
                                "pass (the screen's error bound does not hold?)")
         if not fused:
-            launcher(_row_dist)[(NA,)](
-                xa, xb, counts, incl, dst, src, dist, NB, D, S, total,
+            rows = int(cfg["dist_rows"])
+            launcher(_row_dist)[(cdiv(NA, rows),)](
+                xa, xb, counts, incl, dst, src, dist, NA, NB, D, S, total, ROWS=rows,
                 BLOCK_E=cfg["dist_block_e"], BLOCK_D=block_c(D, cap=cfg["dist_block_d"]))
     return src, dst, dist
 
