@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gzip
+import importlib
 import json
 import os
 import sys
@@ -60,6 +61,9 @@ def main(argv=None):
     p.add_argument("--triton-tiles", nargs="*", default=[],
                    help="extra Triton variants of the flat count pass, each "
                         "BLOCK_N,BLOCK_M,num_warps,num_stages (e.g. 64,128,4,3)")
+    p.add_argument("--triton-config", nargs="*", default=[],
+                   help="extra Triton variants, each KEY=VALUE[,KEY=VALUE...] of "
+                        "eswn_ops.triton.radius_edges.CONFIG (values as JSON, e.g. dist_rows=1)")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
     args = p.parse_args(argv)
     dev = torch.device("cuda")
@@ -100,6 +104,12 @@ def main(argv=None):
             variants.append(("triton, per-tile count 128x128 w8", be,
                              dict(flat_count=False, block_n=128, block_m=128, num_warps=8,
                                   num_stages=3)))
+            for spec in args.triton_config:
+                cfg = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in spec.split(","))}
+                known = importlib.import_module("eswn_ops.triton.radius_edges").CONFIG
+                if set(cfg) - set(known):
+                    p.error(f"--triton-config: unknown keys {sorted(set(cfg) - set(known))}")
+                variants.append((f"triton, {spec}", be, cfg))
             for spec in args.triton_tiles:
                 bn, bm, nw, ns = (int(v) for v in spec.split(","))
                 variants.append((f"triton, flat {bn}x{bm} w{nw} s{ns}", be,
