@@ -34,8 +34,6 @@ def cdist_threshold(xa, xb, B, N, M, r):
 
 def _with_config(fn, cfg):
     """fn run with the Triton radius_edges CONFIG changed by cfg (restored after each call)."""
-    import importlib
-
     RE = importlib.import_module("eswn_ops.triton.radius_edges")
 
     def run():
