@@ -327,6 +327,20 @@ def test_block_table_bad_offsets_stay_inside(pa, pb):
         assert 0 <= row0 <= NA and 0 <= row1 <= NA and 0 <= lo <= hi <= NB
 
 
+def test_strided_offsets():
+    # the block table kernel reads the offsets through raw pointers: a strided view must give
+    # the result of its contiguous copy
+    gen = torch.Generator().manual_seed(4)
+    xa, xb, pa, pb = pairs_case(gen, [9, 0, 14], [11, 6, 13], 5)
+    r = radius_for(xa, xb, pa, pb)
+    pa_s = torch.stack([pa, torch.full_like(pa, 99)], 1)[:, 0]
+    pb_s = torch.stack([pb, torch.full_like(pb, 99)], 1)[:, 0]
+    assert not pa_s.is_contiguous()
+    want = check(xa, xb, pa, pb, r)
+    got = run(xa, xb, pa_s, pb_s, r)
+    assert all(torch.equal(g, w) for g, w in zip(got, want))
+
+
 def test_bad_offsets_raise_before_outputs():
     """The screened op reads and checks the offsets with the edge total: the public messages."""
     gen = torch.Generator().manual_seed(3)

@@ -983,8 +983,10 @@ def _forward_screen(xa, xb, ptr_a, ptr_b, r, max_edges):
         # from a first read until 2026-12-24: the GPU idled from that read to the count pass.)
         G = cdiv(NA, BN) + B  # a bound on the blocks: at most cdiv(na, BN) + 1 per pair
         tab = torch.empty(4 * G + B, dtype=torch.int64, device=dev)  # + the pairs' sums
-        launcher(_block_table_kernel)[(1,)](ptr_a, ptr_b, tab, B, NA, NB, G, BN=BN,
-                                            CHUNK=1024, LOG=max(1, B.bit_length()))
+        # (contiguous: the kernel indexes the raw pointers; a strided view is copied)
+        launcher(_block_table_kernel)[(1,)](ptr_a.contiguous(), ptr_b.contiguous(), tab, B, NA,
+                                            NB, G, BN=BN, CHUNK=1024,
+                                            LOG=max(1, B.bit_length()))
         tmask = torch.empty(G * S, dtype=torch.int64, device=dev)
         check = bool(cfg["check_fill"])
         fused = bool(cfg["fuse_dist"]) and BN * BM <= 8192
