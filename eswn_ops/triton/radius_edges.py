@@ -514,12 +514,19 @@ def _pick(v, rr, R: tl.constexpr, BLOCK_N: tl.constexpr):
 
 
 @triton.jit
-def _emit(dst_ptr, hit, cols, base, run, lim):
-    """Write dst of the tile's hits at base + run + (rank within the tile row); returns the
-    hits per row."""
+def _positions(hit, base, run, lim):
+    """(idx, ok, h) of a tile's hits: output position base + run + (rank within the tile
+    row), written where ok (a hit below lim); h = hit as int32 (its row sums: the hits)."""
     h = hit.to(tl.int32)
     idx = base[:, None] + (run[:, None] + (tl.cumsum(h, axis=1) - h))
-    ok = hit & (idx < lim[:, None])
+    return idx, hit & (idx < lim[:, None]), h
+
+
+@triton.jit
+def _emit(dst_ptr, hit, cols, base, run, lim):
+    """Write dst of the tile's hits at their positions (_positions); returns the hits per
+    row."""
+    idx, ok, h = _positions(hit, base, run, lim)
     tl.store(dst_ptr + idx, cols[None, :] + tl.zeros_like(idx), mask=ok)
     return tl.sum(h, axis=1)
 
@@ -528,9 +535,7 @@ def _emit(dst_ptr, hit, cols, base, run, lim):
 def _emit_edges(dst_ptr, src_ptr, dist_ptr, hit, rows, cols, d2e, base, run, lim):
     """_emit with src and dist too: dist = sqrt_rn(d2e) in the output dtype (as _radius_fill
     writes it)."""
-    h = hit.to(tl.int32)
-    idx = base[:, None] + (run[:, None] + (tl.cumsum(h, axis=1) - h))
-    ok = hit & (idx < lim[:, None])
+    idx, ok, h = _positions(hit, base, run, lim)
     zero = tl.zeros_like(idx)
     tl.store(dst_ptr + idx, cols[None, :] + zero, mask=ok)
     tl.store(src_ptr + idx, rows[:, None] + zero, mask=ok)
