@@ -29,6 +29,17 @@ OPS = ("radius_edges", "segment_max", "linear_segment_max", "segment_mean_gather
 # Measured on the GPU suite (benchmarks/RESULTS.md): which backend is faster per op on CUDA.
 DEFAULT_CUDA_BACKEND = {op: "compiled" for op in OPS}
 
+# Plain tensors: subclasses (DTensor, ...) keep the ops' full dispatch.
+PLAIN_TENSORS = (torch.Tensor, torch.nn.Parameter)
+
+
+def plain_eager_mode() -> bool:
+    """True outside torch.compile, torch dispatch modes (fake tensors, make_fx,
+    functionalization) and functorch transforms: where the ops' eager fast paths (the compiled
+    ops below the Autograd key, the Triton op bodies called directly) may skip the dispatch."""
+    return not (torch.compiler.is_compiling() or torch._C._len_torch_dispatch_stack()
+                or torch._C._are_functorch_transforms_active())
+
 _state = threading.local()
 _global_backend = "auto"
 

@@ -45,7 +45,6 @@ def _op(name: str, backend: str):
 
 
 _COMPILED = {}  # op name -> its _compiled_call
-_PLAIN = (Tensor, torch.nn.Parameter)  # subclasses (DTensor, ...) keep the full dispatch
 
 
 def _compiled_call(name: str):
@@ -66,16 +65,14 @@ def _compiled_call(name: str):
     op = getattr(torch.ops.eswn_ops, name)
     default = op.default
     below = torch._C._AutoDispatchBelowAutograd
-    dispatch_stack = torch._C._len_torch_dispatch_stack
-    functorch = torch._C._are_functorch_transforms_active
-    compiling = torch.compiler.is_compiling
+    plain = _lib.PLAIN_TENSORS
 
     def call(*args):
-        if compiling() or dispatch_stack() or functorch():
+        if not _lib.plain_eager_mode():
             return op(*args)
         grad = torch.is_grad_enabled()
         for a in args:  # a loop, not all(<generator>): this path is a few us long
-            if isinstance(a, Tensor) and (type(a) not in _PLAIN or (grad and a.requires_grad)):
+            if isinstance(a, Tensor) and (type(a) not in plain or (grad and a.requires_grad)):
                 return op(*args)
         with below():
             return default(*args)

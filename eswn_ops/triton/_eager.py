@@ -22,8 +22,9 @@ import inspect
 from typing import Callable
 
 import torch
-from torch import nn
 from torch.library import triton_op
+
+from eswn_ops._lib import PLAIN_TENSORS, plain_eager_mode
 
 
 try:  # wrap_triton launches through a higher-order op unless this is off (triton_op's own
@@ -72,17 +73,12 @@ def triton_op_with_body(name: str) -> Callable:
 
 def eager_ok(*args) -> bool:
     """True when the op body may run directly (plain eager mode, plain tensors)."""
-    if set_wrap_triton_enabled is None or torch.compiler.is_compiling():
-        return False
-    if torch._C._len_torch_dispatch_stack() or torch._C._are_functorch_transforms_active():
+    if set_wrap_triton_enabled is None or not plain_eager_mode():
         return False
     for a in args:  # a loop, not all(<generator>): ~0.5 us less on a ~20 us path
-        if isinstance(a, torch.Tensor) and type(a) not in _PLAIN:
+        if isinstance(a, torch.Tensor) and type(a) not in PLAIN_TENSORS:
             return False
     return True
-
-
-_PLAIN = (torch.Tensor, nn.Parameter)  # subclasses (DTensor, ...) keep the op's dispatch
 
 
 def eager_function(op, setup_context: Callable, backward: Callable):
