@@ -29,9 +29,12 @@ def _extension():
     rel = lambda p: os.path.relpath(p, ROOT)  # noqa: E731  setuptools wants relative paths
     sources = [rel(p) for p in ["csrc/registration.cpp", "csrc/python_module.cpp"]]
     sources += sorted(rel(p) for p in glob.glob(os.path.join(ROOT, "csrc", "cpu", "*.cpp")))
+    # the C++ host path of the Triton ops: needs no CUDA toolkit (the driver is opened at run
+    # time), so it is part of every build
+    sources += sorted(rel(p) for p in glob.glob(os.path.join(ROOT, "csrc", "triton", "*.cpp")))
     include_dirs = [os.path.join(ROOT, "csrc", "include"), os.path.join(ROOT, "csrc")]
     cxx = ["-O3"]  # the C++ standard is torch's choice (C++17 up to 2.13, C++20 from 2.14)
-    link = []
+    link = ["-ldl"]  # dlopen of libcuda.so.1 (csrc/triton/launch.cpp)
     if torch.backends.openmp.is_available():
         # at::parallel_for expands to an OpenMP region in the header; without -fopenmp it
         # silently runs on one thread.

@@ -75,7 +75,7 @@ run_pytest() {
   GPU_TESTS="tests/test_ops.py tests/test_validation.py tests/test_triton.py tests/test_weave_fused.py
     tests/test_determinism.py tests/test_fuzz.py tests/test_inputs_unmodified.py tests/test_compile.py
     tests/test_nn.py tests/test_edge_set.py tests/test_graphs.py tests/test_triton_radius_screen.py
-    tests/test_triton_launch.py"
+    tests/test_triton_launch.py tests/test_triton_native.py"
   if [ -n "${PYTEST_ARGS:-}" ]; then read -r -a args <<< "$PYTEST_ARGS"
   else args=(-n ${PYTEST_WORKERS:-12} -k "cuda or test_triton or test_weave_fused"
              ${PYTEST_FILES:-$GPU_TESTS}); fi

@@ -276,6 +276,9 @@ def site_checks(monkeypatch):
         pytest.skip("needs CUDA or TRITON_INTERPRET=1")
     import eswn_ops.triton  # noqa: F401
 
+    # the cached path is what is checked: the forward segment ops' C++ host path ("native",
+    # tests/test_triton_native.py) would launch past the stand-ins once it has their kernels
+    monkeypatch.setattr(L, "_MODE", ["fast"])
     seen, sites, kernels = {}, set(), {}
     found, calls = _launch_sites()
     for (mod_name, alias, owner), names in found.items():

@@ -81,7 +81,7 @@ def eager_ok(*args) -> bool:
     return True
 
 
-def eager_function(op, setup_context: Callable, backward: Callable):
+def eager_function(op, setup_context: Callable, backward: Callable, native=None):
     """A torch.autograd.Function running ``op.body`` with the op's autograd formula.
 
     The Function is the classic kind (``forward(ctx, *args)`` calling the op's
@@ -89,9 +89,17 @@ def eager_function(op, setup_context: Callable, backward: Callable):
     latter, ``Function.apply`` binds the arguments through ``inspect.signature`` on every call,
     which measured 59% of ``apply``'s host time (cProfile, segment_max with the launch
     stubbed, CPU, 2026-12-21). The op's defaults are filled in here once instead.
+
+    ``native`` (an ``_native.NativeOp`` or None): the op's C++ host path, which the body tries
+    first with the same (completed) arguments.
     """
     body = op.body
     defaults = tuple(p.default for p in inspect.signature(body).parameters.values())
+    if native is not None:
+        py_body = body
+
+        def body(*args):
+            return native(py_body, args)
 
     def complete(args):
         return args + defaults[len(args):] if len(args) < len(defaults) else args
@@ -103,7 +111,7 @@ def eager_function(op, setup_context: Callable, backward: Callable):
         return out
 
     cls = type(
-        f"_Eager{body.__name__}",
+        f"_Eager{op.body.__name__}",
         (torch.autograd.Function,),
         {"forward": staticmethod(forward), "backward": staticmethod(backward)},
     )

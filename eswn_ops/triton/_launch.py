@@ -57,16 +57,19 @@ try:
 except ImportError:  # pragma: no cover - a triton without the interpreter
     InterpretedFunction = ()
 
-_MODE = ["fast"]  # the launch mode of this process (set_launch_mode); a list: set in place
+_MODE = ["native"]  # the launch mode of this process (set_launch_mode); a list: set in place
+LAUNCH_MODES = ("native", "fast", "jit")
 
 
 def set_launch_mode(mode: str) -> None:
-    """``"fast"`` (the default: cached CompiledKernel launches) or ``"jit"`` (every launch
-    through ``JITFunction.run``). The environment variable ESWN_TRITON_LAUNCH sets it when
+    """``"native"`` (the default: the forward segment ops' host path in C++ where eswn_ops._C
+    has it, ``eswn_ops/triton/_native.py``; every other launch as in "fast"), ``"fast"``
+    (cached CompiledKernel launches from Python) or ``"jit"`` (every launch through
+    ``JITFunction.run``). The environment variable ESWN_TRITON_LAUNCH sets it when
     eswn_ops.triton is imported; it is not read again per launch (~1 us of os.environ per
     read, on a path that costs ~20-30 us a call)."""
-    if mode not in ("fast", "jit"):
-        raise ValueError(f"launch mode must be 'fast' or 'jit', got {mode!r}")
+    if mode not in LAUNCH_MODES:
+        raise ValueError(f"launch mode must be one of {LAUNCH_MODES}, got {mode!r}")
     _MODE[0] = mode
 
 
@@ -74,7 +77,23 @@ def get_launch_mode() -> str:
     return _MODE[0]
 
 
-set_launch_mode(os.environ.get("ESWN_TRITON_LAUNCH", "fast"))
+set_launch_mode(os.environ.get("ESWN_TRITON_LAUNCH", "native"))
+
+# the launches of the cached path recorded while a capture is on (capture_start): how the
+# native path (_native.py) learns which compiled kernel an op body launched
+_CAPTURE = [None]
+
+
+def capture_start() -> list:
+    """Record the cached path's launches, as (fn, grid, args, kwargs, CompiledKernel, device),
+    into the returned list until capture_stop()."""
+    got = []
+    _CAPTURE[0] = got
+    return got
+
+
+def capture_stop() -> None:
+    _CAPTURE[0] = None
 
 
 def launcher(fn):
@@ -104,7 +123,7 @@ def _cached(fn):
         # object without a kernel's parameters (a test's recorder) is passed through
         fast = hasattr(fn, "params") and not isinstance(fn, InterpretedFunction)
         fk = fn._eswn_fast = FastKernel(fn) if fast else False
-    if fk is False or _MODE[0] != "fast":
+    if fk is False or _MODE[0] == "jit":
         return fn
     return fk
 
@@ -205,6 +224,9 @@ class FastKernel:
         meta = None if enter is None else ck.launch_metadata(grid, stream, *args, *tail)
         ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter,
                kn.runtime.launch_exit_hook, *args, *tail)
+        cap = _CAPTURE[0]
+        if cap is not None:
+            cap.append((self.fn, grid, args, kwargs, ck, parts[0]))
         return ck
 
     def _first(self, key, grid, args, kwargs):
@@ -220,6 +242,9 @@ class FastKernel:
         ck = self.fn[grid](*args, **kwargs)
         if ck is not None and not hasattr(ck, "result"):  # a finished compile only
             self.cache[key] = (ck, tuple(tail))
+            cap = _CAPTURE[0]
+            if cap is not None:
+                cap.append((self.fn, grid, args, kwargs, ck, key[0]))
         return ck
 
     def generic(self, grid, args, kwargs):

@@ -34,6 +34,7 @@ from torch import Tensor
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._launch import launcher
+from eswn_ops.triton._native import native_op
 from eswn_ops.triton._utils import (acc_dtype, any_zero, argmax_combine, block_c, cdiv,
                                     check_float, check_segments, fits_int32, group_rows, pow2,
                                     seg_group, seg_tile, segment_index_args, store_argmax)
@@ -275,7 +276,9 @@ def _backward(ctx, grad_out, grad_arg):
 
 
 _lsm_op.register_autograd(_backward, setup_context=_setup)
-_LinearSegmentMaxEager = eager_function(_lsm_op, _setup, _backward)
+_LinearSegmentMaxEager = eager_function(
+    _lsm_op, _setup, _backward,
+    native=native_op("linear_segment_max", "triton_linear_segment_max", CONFIG))
 
 
 def linear_segment_max(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,

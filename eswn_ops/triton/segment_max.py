@@ -28,6 +28,7 @@ from torch import Tensor
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._launch import launcher
+from eswn_ops.triton._native import native_op
 from eswn_ops.triton._utils import (any_zero, argmax_combine, block_c, block_rows, cdiv,
                                     check_float, check_segments, fits_int32, group_tile,
                                     seg_group, seg_tile, segment_index_args, store_argmax)
@@ -140,7 +141,9 @@ def _backward(ctx, grad_out, grad_arg):
 
 
 _segment_max_op.register_autograd(_backward, setup_context=_setup)
-_SegmentMaxEager = eager_function(_segment_max_op, _setup, _backward)
+_SegmentMaxEager = eager_function(
+    _segment_max_op, _setup, _backward,
+    native=native_op("segment_max", "triton_segment_max", CONFIG))
 
 
 def segment_max(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:

@@ -21,6 +21,7 @@ from torch import Tensor
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._launch import launcher
+from eswn_ops.triton._native import native_op
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
                                     group_tile, row_group_start, seg_tile, segment_index_args)
 
@@ -102,7 +103,9 @@ def _backward(ctx, grad):
 
 
 _mean_gather_op.register_autograd(_backward, setup_context=_setup)
-_MeanGatherEager = eager_function(_mean_gather_op, _setup, _backward)
+_MeanGatherEager = eager_function(
+    _mean_gather_op, _setup, _backward,
+    native=native_op("segment_mean_gather", "triton_segment_mean_gather", CONFIG))
 
 
 def segment_mean_gather(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tensor:

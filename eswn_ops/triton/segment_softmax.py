@@ -27,6 +27,7 @@ from torch import Tensor
 
 from eswn_ops.triton._eager import eager_function, eager_ok, triton_op_with_body
 from eswn_ops.triton._launch import launcher
+from eswn_ops.triton._native import native_op
 from eswn_ops.triton._utils import (any_zero, cdiv, check_float, check_segments, fits_int32,
                                     group_tile, max_nan_combine, row_group_start, seg_tile,
                                     segment_index_args)
@@ -200,7 +201,9 @@ def _backward(ctx, grad):
 
 
 _softmax_op.register_autograd(_backward, setup_context=_setup)
-_SoftmaxEager = eager_function(_softmax_op, _setup, _backward)
+_SoftmaxEager = eager_function(
+    _softmax_op, _setup, _backward,
+    native=native_op("segment_softmax", "triton_segment_softmax", CONFIG))
 
 
 def segment_softmax(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None, log: bool = False) -> Tensor:
