@@ -7,9 +7,10 @@ Backends:
               TRITON_INTERPRET=1, for testing).
   "reference" the pure-PyTorch reference (eswn_ops.reference).
   "auto"      (default) CPU tensors: compiled, else reference. CUDA tensors: the faster of
-              compiled and Triton for that op as measured (DEFAULT_CUDA_BACKEND, from
-              benchmarks/RESULTS.md), falling back to Triton when the CUDA kernels were not
-              built, then to the reference.
+              compiled and Triton for that op as measured (DEFAULT_CUDA_BACKEND, and
+              CUDA_SIZE_SWITCH where the faster one depends on the input's size; from
+              benchmarks/RESULTS.md), falling back to the other when one is not available
+              (Triton when the CUDA kernels were not built), then to the reference.
 """
 from __future__ import annotations
 
@@ -26,8 +27,18 @@ _ALIASES = {"cpu": "compiled", "cuda": "compiled", "c++": "compiled"}
 OPS = ("radius_edges", "segment_max", "linear_segment_max", "segment_mean_gather",
        "segment_softmax")
 
-# Measured on the GPU suite (benchmarks/RESULTS.md): which backend is faster per op on CUDA.
-DEFAULT_CUDA_BACKEND = {op: "compiled" for op in OPS}
+# Measured on the GPU suite (benchmarks/RESULTS.md, "Ninth series", H100, 2026-12-24): which
+# backend is faster per op on CUDA. With their forward host path in C++ (the Triton launch mode
+# "native") the Triton segment ops were faster than the compiled ones at E = 262,144 and at
+# E = 4,194,304 (C = 16), except linear_segment_max at 4M; radius_edges is faster compiled.
+DEFAULT_CUDA_BACKEND = {"radius_edges": "compiled", "segment_max": "triton",
+                        "linear_segment_max": "triton", "segment_mean_gather": "triton",
+                        "segment_softmax": "triton"}
+# op -> (elements of x, backend): above that size of x the other backend is the default.
+# linear_segment_max: Triton took 0.93-0.95x the compiled op's time at E x C = 4.2M elements
+# and 1.16-1.17x at 67M; the switch sits at their geometric mean (2**24 elements), the
+# crossover not being measured in between.
+CUDA_SIZE_SWITCH = {"linear_segment_max": (1 << 24, "compiled")}
 
 # Plain tensors: subclasses (DTensor, ...) keep the ops' full dispatch.
 PLAIN_TENSORS = (torch.Tensor, torch.nn.Parameter)
@@ -132,8 +143,27 @@ def backend(name: str):
         _state.backend = prev
 
 
-def resolve(op: str, device: torch.device) -> str:
-    """The concrete backend ("compiled", "triton" or "reference") for ``op`` on ``device``."""
+_NATIVE: list = []  # (eswn_ops.triton._launch, _native) once imported, or None
+
+
+def _triton_native_on() -> bool:
+    """Whether the Triton segment ops run their forward host path in C++ (launch mode
+    "native" and an eswn_ops._C that has it): what the Triton defaults were measured with."""
+    if not _NATIVE:
+        try:
+            from eswn_ops.triton import _launch, _native
+
+            _NATIVE.append((_launch, _native) if _native.available() else None)
+        except Exception:
+            _NATIVE.append(None)
+    mods = _NATIVE[0]
+    return mods is not None and mods[0]._MODE[0] == "native"
+
+
+def resolve(op: str, device: torch.device, numel: int | None = None) -> str:
+    """The concrete backend ("compiled", "triton" or "reference") for ``op`` on ``device``;
+    ``numel``, the elements of the op's main input, for the defaults that depend on size
+    (CUDA_SIZE_SWITCH)."""
     want = get_backend()
     is_cuda = device.type == "cuda"
     if want == "reference":
@@ -157,6 +187,13 @@ def resolve(op: str, device: torch.device) -> str:
     # auto
     if is_cuda:
         pref = DEFAULT_CUDA_BACKEND.get(op, "compiled")
+        switch = CUDA_SIZE_SWITCH.get(op)
+        if switch is not None and isinstance(numel, int) and numel > switch[0]:
+            pref = switch[1]
+        if pref == "triton" and not (plain_eager_mode() and _triton_native_on()):
+            # the figures are eager calls through the Triton ops' C++ host path: traced or
+            # compiled, or with that path off, the default stays the compiled ops
+            pref = "compiled"
         if pref == "triton" and triton_available():
             return "triton"
         if compiled_has_cuda():

@@ -182,7 +182,7 @@ def linear_segment_max(
         )
     if bias.shape[0] != weight.shape[0]:
         raise ValueError(f"bias must have {weight.shape[0]} entries, got {bias.shape[0]}")
-    be = _lib.resolve("linear_segment_max", x.device)
+    be = _lib.resolve("linear_segment_max", x.device, x.numel())
     if be == "reference":
         return reference.linear_segment_max(x, weight, bias, ptr, perm)
     return _op("linear_segment_max", be)(x, weight, bias, ptr, perm)

@@ -185,7 +185,6 @@ class _FakeCK:
 
 @needs_native
 def test_registration_admits_only_the_planned_launch(monkeypatch, pushed):
-    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
     x, ptr, _ = _inputs(300, 16, 10, False, torch.float32, torch.int64, seed=6)
     log = []
     monkeypatch.setattr(SMX, "launcher", lambda fn: _Recorder(log, fn))
@@ -195,10 +194,15 @@ def test_registration_admits_only_the_planned_launch(monkeypatch, pushed):
            for i, (n, c) in enumerate(zip(fn.arg_names, _native._constexpr_flags(fn)))}
     made = _native.launch_string(fn, grid, args, kwargs)
     assert made == _plan("segment_max", x, ptr, None)
+    # CPU tensors plan as device -1: the stand-in launches "on" -1
     _native.clear()
     try:
         before = _native.registered()
-        launch = (fn, grid, args, kwargs, _FakeCK(sig), 0)
+        # a kernel loaded for another device than the key's is not registered
+        with pytest.warns(RuntimeWarning):
+            assert _native._register(made, [(fn, grid, args, kwargs, _FakeCK(sig), 0)]) is False
+        _native.clear()
+        launch = (fn, grid, args, kwargs, _FakeCK(sig), -1)
         assert _native._register(made, [launch]) is True
         assert _native.registered() == before + 1 and not _native.REFUSED
         # another grid than planned: refused, with a warning
@@ -210,7 +214,7 @@ def test_registration_admits_only_the_planned_launch(monkeypatch, pushed):
         ck = _FakeCK(sig)
         ck.metadata.global_scratch_size = 128
         with pytest.warns(RuntimeWarning):
-            assert _native._register(made, [(fn, grid, args, kwargs, ck, 0)]) is False
+            assert _native._register(made, [(fn, grid, args, kwargs, ck, -1)]) is False
     finally:
         _native.clear()
 
@@ -277,3 +281,40 @@ def test_cuda_native_equals_python_path(monkeypatch, name, E, C, S, perm, dtype,
     for a, b_, c in zip(*(o if isinstance(o, tuple) else (o,) for o in (want, first, second))):
         assert torch.equal(a, b_) and torch.equal(a, c)
     assert not _native.REFUSED, _native.REFUSED
+
+
+# ------------------------------------------------------------------------------------------
+# the CUDA defaults that these figures chose (eswn_ops._lib.DEFAULT_CUDA_BACKEND)
+# ------------------------------------------------------------------------------------------
+@needs_native
+def test_cuda_defaults_follow_the_measured_figures(monkeypatch):
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from eswn_ops import _lib
+
+    monkeypatch.setattr(_lib, "compiled_has_cuda", lambda: True)
+    monkeypatch.setattr(_lib, "_global_backend", "auto")
+    cuda = torch.device("cuda")
+    want = {"radius_edges": "compiled", "segment_max": "triton", "segment_mean_gather": "triton",
+            "segment_softmax": "triton", "linear_segment_max": "triton"}
+    for op, be in want.items():
+        assert _lib.resolve(op, cuda) == be, op
+    # linear_segment_max above 2**24 elements of x: the compiled op (faster at E x C = 67M)
+    assert _lib.resolve("linear_segment_max", cuda, 262_144 * 16) == "triton"
+    assert _lib.resolve("linear_segment_max", cuda, 4_194_304 * 16) == "compiled"
+    # CPU tensors keep the compiled ops
+    assert _lib.resolve("segment_max", torch.device("cpu")) == "compiled"
+    # the Triton defaults were measured through the C++ host path: without it, or traced,
+    # the compiled ops
+    with monkeypatch.context() as m:
+        m.setattr(_launch, "_MODE", ["fast"])
+        assert _lib.resolve("segment_max", cuda) == "compiled"
+
+    class Mode(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            return func(*args, **(kwargs or {}))
+    with Mode():
+        assert _lib.resolve("segment_softmax", cuda) == "compiled"
+    # an explicit backend is always honoured
+    with _lib.backend("compiled"):
+        assert _lib.resolve("segment_max", cuda) == "compiled"

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 
 import torch
 from triton import knobs
@@ -79,21 +80,21 @@ def get_launch_mode() -> str:
 
 set_launch_mode(os.environ.get("ESWN_TRITON_LAUNCH", "native"))
 
-# the launches of the cached path recorded while a capture is on (capture_start): how the
-# native path (_native.py) learns which compiled kernel an op body launched
-_CAPTURE = [None]
+# the launches of the cached path recorded while a capture is on (capture_start), per thread:
+# how the native path (_native.py) learns which compiled kernel an op body launched
+_CAPTURE = threading.local()
 
 
 def capture_start() -> list:
-    """Record the cached path's launches, as (fn, grid, args, kwargs, CompiledKernel, device),
-    into the returned list until capture_stop()."""
+    """Record this thread's launches through the cached path, as (fn, grid, args, kwargs,
+    CompiledKernel, device), into the returned list until capture_stop()."""
     got = []
-    _CAPTURE[0] = got
+    _CAPTURE.launches = got
     return got
 
 
 def capture_stop() -> None:
-    _CAPTURE[0] = None
+    _CAPTURE.launches = None
 
 
 def launcher(fn):
@@ -224,7 +225,7 @@ class FastKernel:
         meta = None if enter is None else ck.launch_metadata(grid, stream, *args, *tail)
         ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter,
                kn.runtime.launch_exit_hook, *args, *tail)
-        cap = _CAPTURE[0]
+        cap = getattr(_CAPTURE, "launches", None)
         if cap is not None:
             cap.append((self.fn, grid, args, kwargs, ck, parts[0]))
         return ck
@@ -242,7 +243,7 @@ class FastKernel:
         ck = self.fn[grid](*args, **kwargs)
         if ck is not None and not hasattr(ck, "result"):  # a finished compile only
             self.cache[key] = (ck, tuple(tail))
-            cap = _CAPTURE[0]
+            cap = getattr(_CAPTURE, "launches", None)
             if cap is not None:
                 cap.append((self.fn, grid, args, kwargs, ck, key[0]))
         return ck

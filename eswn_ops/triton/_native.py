@@ -145,7 +145,8 @@ def _register(planned: str, launches) -> bool:
           and not getattr(md, "profile_scratch_size", 0)
           and not getattr(md, "launch_cooperative_grid", False)
           and not getattr(md, "launch_pdl", False)
-          and launches[0][5] == torch.cuda.current_device())
+          # the kernel was loaded for the device it launched on: the key's device
+          and key.split("|", 2)[1] == f"d{launches[0][5]}")
     if not ok:
         _C.triton_refuse(key)
         REFUSED.append((planned, made))
