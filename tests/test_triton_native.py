@@ -84,16 +84,16 @@ def pushed():
     """The shipped CONFIG of every op pushed to the C++ plan (restored afterwards)."""
     ops = [(n, m) for n, m in (("segment_max", SMX), ("linear_segment_max", LSM),
                                ("segment_mean_gather", SMG), ("segment_softmax", SSM))]
-    saved = {n: {g: dict(m.CONFIG[g]) for g in ("src", "perm")} for n, m in ops}
+    saved = {n: {g: dict(c) for g, c in m.CONFIG.items()} for n, m in ops}
 
     def push():
         for n, m in ops:
-            for g in ("src", "perm"):
-                _native._C.triton_set_config(f"{n}/{g}", m.CONFIG[g])
+            for g, c in m.CONFIG.items():
+                _native._C.triton_set_config(f"{n}/{g}", c)
     push()
     yield push
     for n, m in ops:
-        for g in ("src", "perm"):
+        for g in saved[n]:
             m.CONFIG[g] = saved[n][g]
     push()
 
@@ -121,6 +121,20 @@ def test_cpp_plan_of_linear_segment_max(monkeypatch, pushed, E, C, S, perm, dtyp
     b = torch.randn(C, dtype=dtype)
     want = _python_launch(monkeypatch, LSM, LSM._lsm_op.body, (x, w, b, ptr, p))
     assert _plan("linear_segment_max", x, ptr, p, weight=w, bias=b) == want
+
+
+@needs_native
+@pytest.mark.parametrize("E,C,S,perm,dtype,idx", list(_cases()))
+def test_cpp_plan_of_the_backward_ops(monkeypatch, pushed, E, C, S, perm, dtype, idx):
+    x, ptr, p = _inputs(E, C, S, perm, dtype, idx, seed=E + 3 * C)
+    g = torch.randn(S, C, dtype=dtype)
+    arg = torch.randint(-1, E, (S, C))
+    want = _python_launch(monkeypatch, SMX, SMX._segment_max_backward_op.body, (g, arg, E))
+    assert _native._C.triton_segment_max_backward(g, arg, E, False) == want
+    for log in (False, True):
+        want = _python_launch(monkeypatch, SSM, SSM._softmax_backward_op.body,
+                              (x, x.exp(), ptr, p, log))
+        assert _native._C.triton_segment_softmax_backward(x, x.exp(), ptr, p, log, False) == want
 
 
 @needs_native
@@ -318,3 +332,39 @@ def test_cuda_defaults_follow_the_measured_figures(monkeypatch):
     # an explicit backend is always honoured
     with _lib.backend("compiled"):
         assert _lib.resolve("segment_max", cuda) == "compiled"
+
+
+@cuda
+@needs_native
+@pytest.mark.parametrize("name", ["segment_max", "segment_softmax", "log_softmax"])
+@pytest.mark.parametrize("E,C,S,perm,dtype,idx", list(_cases()))
+def test_cuda_native_backward_equals_python_path(monkeypatch, name, E, C, S, perm, dtype, idx):
+    """The backward ops' C++ host path (opt-in, _native.BACKWARD): gradients bit-identical to
+    the Python path's, the second call served from C++ alone."""
+    x, ptr, p = (t.cuda() if t is not None else None
+                 for t in _inputs(E, C, S, perm, dtype, idx, seed=E + 5 * S))
+    log = name == "log_softmax"
+    mod = SMX if name == "segment_max" else SSM
+    if name == "segment_max":
+        _, arg = SMX.segment_max(x, ptr, p)
+        g = torch.randn(S, C, dtype=dtype, device="cuda")
+
+        def call():
+            return SMX.segment_max_backward(g, arg, E)
+    else:
+        out = SSM.segment_softmax(x, ptr, p, log)
+        g = torch.randn(E, C, dtype=dtype, device="cuda")
+
+        def call():
+            return SSM.segment_softmax_backward(g, out, ptr, p, log)
+    _native.clear()
+    monkeypatch.setitem(_native.BACKWARD, 0, False)
+    want = call()
+    monkeypatch.setitem(_native.BACKWARD, 0, True)
+    first = call()
+    n = _native.registered()
+    monkeypatch.setattr(mod, "launcher", lambda fn: (_ for _ in ()).throw(
+        AssertionError("the Python path launched")))
+    second = call()
+    assert _native.registered() == n == 1 and not _native.REFUSED, _native.REFUSED
+    assert torch.equal(want, first) and torch.equal(want, second)

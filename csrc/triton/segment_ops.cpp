@@ -9,6 +9,7 @@
 #include "triton/segment_ops.h"
 
 #include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
 
 #include <map>
 #include <mutex>
@@ -118,10 +119,10 @@ Result finish(Launch& l, bool launch) {
 // finish(), and on a hit: the output (options, shape) and the int64 arg output (s_arg >= 0)
 // allocated, bound to their slots and the kernel launched
 Result with_outputs(Launch& l, bool launch, at::IntArrayRef shape, const at::TensorOptions& opt,
-                    int s_out, int s_arg) {
+                    int s_out, int s_arg, bool zero = false) {
   Result r = finish(l, launch);
   if (r.kind != Result::kLaunched) return r;
-  at::Tensor out = at::empty(shape, opt);
+  at::Tensor out = zero ? at::zeros(shape, opt) : at::empty(shape, opt);
   l.bind(s_out, out);
   r.outputs.push_back(out);
   if (s_arg >= 0) {
@@ -257,6 +258,69 @@ Result rowwise(const char* op, const char* kernel, const at::Tensor& x, const at
 }
 
 }  // namespace
+
+Result segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg, int64_t num_rows,
+                            bool launch) {
+  if (!grad_out.defined() || !arg.defined() || (launch && !grad_out.is_cuda())) return {};
+  if (grad_out.dim() != 2 || !is_float(grad_out) || !grad_out.is_contiguous()) return {};
+  if (arg.scalar_type() != at::kLong || !arg.is_contiguous() || arg.sizes() != grad_out.sizes() ||
+      arg.device() != grad_out.device())
+    return {};
+  const int64_t S = grad_out.size(0), C = grad_out.size(1);
+  if (S == 0 || C == 0 || num_rows <= 0) return {};
+  // _utils.block_c and block_rows(BC, budget=4096, cap=128)
+  const int64_t bc = std::max<int64_t>(1, std::min<int64_t>(pow2(C), 128));
+  const int64_t bs = std::max<int64_t>(1, std::min<int64_t>(pow2(std::max<int64_t>(1, 4096 / bc)),
+                                                            128));
+  Launch l("_segment_max_bwd", grad_out.device().index());
+  l.tensor(grad_out);
+  l.tensor(arg);
+  const int s_gx = l.output(grad_out.scalar_type());
+  l.integer(S);
+  l.integer(C);
+  l.integer(num_rows);
+  l.constant("BLOCK_S", bs);
+  l.constant("BLOCK_C", bc);
+  l.warps(4);
+  l.grid(cdiv(S, bs), cdiv(C, bc));
+  return with_outputs(l, launch, {num_rows, C}, grad_out.options(), s_gx, -1, /*zero=*/true);
+}
+
+Result segment_softmax_backward(const at::Tensor& grad_out, const at::Tensor& out,
+                                const at::Tensor& ptr, const std::optional<at::Tensor>& perm,
+                                bool log, bool launch) {
+  int64_t S = 0, E = 0;
+  SegConfig cfg;
+  if (!grad_out.defined() || !plain_segments(out, ptr, perm, launch, &S, &E) ||
+      !get_config(std::string("segment_softmax") + (perm.has_value() ? "/bwd_perm" : "/bwd_src"),
+                  &cfg))
+    return {};
+  if (grad_out.scalar_type() != out.scalar_type() || grad_out.sizes() != out.sizes() ||
+      !grad_out.is_contiguous() || grad_out.device() != out.device())
+    return {};
+  const int64_t C = out.size(1);
+  const bool has_perm = perm.has_value();
+  const Tile t = seg_tile(cfg, C, E, S, 1);
+  Launch l("_softmax_bwd", out.device().index());
+  l.tensor(grad_out);
+  l.tensor(out);
+  l.tensor(ptr);
+  l.tensor(has_perm ? *perm : ptr);
+  const int s_gx = l.output(out.scalar_type());
+  l.integer(S);
+  l.integer(E);
+  l.constant("C", C);
+  l.flag("HAS_PERM", has_perm);
+  l.flag("LOG", log);
+  l.flag("IS_F64", out.scalar_type() == at::kDouble);
+  l.flag("IDX64", !fits_int32(E, C));
+  l.constant("SEGS", t.segs);
+  l.constant("BLOCK_R", t.rows);
+  l.constant("BLOCK_C", t.cols);
+  l.warps(static_cast<int>(t.num_warps));
+  l.grid(cdiv(S, t.segs), cdiv(C, t.cols));
+  return with_outputs(l, launch, {E, C}, out.options(), s_gx, -1);
+}
 
 Result segment_mean_gather(const at::Tensor& x, const at::Tensor& ptr,
                            const std::optional<at::Tensor>& perm, bool launch) {

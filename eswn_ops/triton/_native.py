@@ -31,6 +31,7 @@ eswn_ops._C was built without this path.
 from __future__ import annotations
 
 import inspect
+import os
 import warnings
 from typing import Callable, Optional
 
@@ -54,6 +55,9 @@ def _load():
 
 
 _C = _load()
+# the backward ops' C++ host path (segment_max_backward, segment_softmax_backward): off until it
+# has run on a card; ESWN_TRITON_NATIVE_BACKWARD=1 at import, or BACKWARD[0] = True, turns it on
+BACKWARD = [os.environ.get("ESWN_TRITON_NATIVE_BACKWARD", "0") == "1"]
 _KEEP: list = []  # the CompiledKernels whose CUfunctions are registered: kept alive
 REFUSED: list = []  # (planned, Python launch) per refused key: what differed
 
@@ -160,33 +164,41 @@ def _register(planned: str, launches) -> bool:
 
 
 class NativeOp:
-    """The eager entry of one op (module doc): ``op(body, args)``."""
+    """The eager entry of one op (module doc): ``op(body, args)``. ``groups``: the op module's
+    CONFIG entries its C++ plan reads (pushed as "<name>/<group>"); ``opt_in``: served only
+    while ``BACKWARD[0]`` is on (the backward ops, until they have run on a card)."""
 
-    def __init__(self, name: str, native: Callable, config: dict):
+    def __init__(self, name: str, native: Callable, config: Optional[dict],
+                 groups=("src", "perm"), opt_in: bool = False):
         self.name = name
         self.native = native
-        self.config = config  # the op module's CONFIG (its "src" and "perm" entries)
+        self.config = config
+        self.groups = tuple(groups)
+        self.opt_in = opt_in
         self.pushed: dict = {}
 
     def _sync(self) -> bool:
         cfg = self.config
         pushed = self.pushed
-        if cfg["src"] == pushed.get("src") and cfg["perm"] == pushed.get("perm"):
+        for g in self.groups:
+            if cfg[g] != pushed.get(g):
+                break
+        else:
             return True
         try:
-            for g in ("src", "perm"):
+            for g in self.groups:
                 _C.triton_set_config(f"{self.name}/{g}", cfg[g])
         except (KeyError, RuntimeError, TypeError, ValueError):
             # a setting the C++ plan does not know: this op keeps the Python path until the
             # CONFIG entries change again
             self.pushed = {}
             return False
-        self.pushed = {g: dict(cfg[g]) for g in ("src", "perm")}
+        self.pushed = {g: dict(cfg[g]) for g in self.groups}
         return True
 
     def __call__(self, body: Callable, args: tuple):
         hook = knobs.runtime.launch_enter_hook  # a HookChain: set when it has calls
-        if (_launch._MODE[0] != "native" or U.FORCE_INT64
+        if (_launch._MODE[0] != "native" or U.FORCE_INT64 or (self.opt_in and not BACKWARD[0])
                 or (hook is not None and getattr(hook, "calls", True)) or not self._sync()):
             return body(*args)
         r = self.native(*args)
@@ -203,11 +215,14 @@ class NativeOp:
         return out
 
 
-def native_op(name: str, attr: str, config: dict) -> Optional[NativeOp]:
-    """The NativeOp of op ``name`` (its C++ function ``_C.<attr>``), or None without the build."""
-    if _C is None:
+def native_op(name: str, attr: str, config: Optional[dict], groups=("src", "perm"),
+              opt_in: bool = False) -> Optional[NativeOp]:
+    """The NativeOp of op ``name`` (its C++ function ``_C.<attr>``), or None without the build
+    (or with a build that lacks that function)."""
+    fn = getattr(_C, attr, None) if _C is not None else None
+    if fn is None:
         return None
-    return NativeOp(name, getattr(_C, attr), config)
+    return NativeOp(name, fn, config, groups, opt_in)
 
 
 def registered() -> int:
