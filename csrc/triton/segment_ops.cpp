@@ -11,6 +11,7 @@
 #include <ATen/ops/empty.h>
 #include <ATen/ops/zeros.h>
 
+#include <initializer_list>
 #include <map>
 #include <mutex>
 
@@ -134,8 +135,31 @@ Result with_outputs(Launch& l, bool launch, at::IntArrayRef shape, const at::Ten
   return r;
 }
 
-std::string grouping(const char* op, const std::optional<at::Tensor>& perm) {
-  return std::string(op) + (perm.has_value() ? "/perm" : "/src");
+// the CONFIG entry of op for this grouping: "<op>/<prefix>src" or "<op>/<prefix>perm"
+std::string grouping(const char* op, const std::optional<at::Tensor>& perm,
+                     const char* prefix = "") {
+  return std::string(op) + "/" + prefix + (perm.has_value() ? "perm" : "src");
+}
+
+// the segment kernels' ptr and perm arguments (ptr stands in for perm without one: the kernel
+// does not read it, HAS_PERM being false), as _utils.segment_index_args passes them
+void index_args(Launch& l, const at::Tensor& ptr, const std::optional<at::Tensor>& perm) {
+  l.tensor(ptr);
+  l.tensor(perm.has_value() ? *perm : ptr);
+}
+
+// SEGS, BLOCK_R, BLOCK_C: the tile constexprs every v2 segment kernel ends with (before any
+// op-specific ones)
+void tile_constants(Launch& l, const Tile& t) {
+  l.constant("SEGS", t.segs);
+  l.constant("BLOCK_R", t.rows);
+  l.constant("BLOCK_C", t.cols);
+}
+
+// the warps and the grid (cdiv(S, SEGS), cdiv(C, BLOCK_C)) of a v2 segment kernel
+void tile_launch(Launch& l, const Tile& t, int64_t S, int64_t C) {
+  l.warps(static_cast<int>(t.num_warps));
+  l.grid(cdiv(S, t.segs), cdiv(C, t.cols));
 }
 
 }  // namespace
@@ -162,8 +186,7 @@ Result segment_max(const at::Tensor& x, const at::Tensor& ptr,
   const bool idx64 = !(fits_int32(E, C) && fits_int32(S + 1, C));
   Launch l("_segment_max_fwd", x.device().index());
   l.tensor(x);
-  l.tensor(ptr);
-  l.tensor(has_perm ? *perm : ptr);
+  index_args(l, ptr, perm);
   const int s_out = l.output(x.scalar_type());
   const int s_arg = l.output(at::kLong);
   l.integer(S);
@@ -171,11 +194,8 @@ Result segment_max(const at::Tensor& x, const at::Tensor& ptr,
   l.constant("C", C);
   l.flag("HAS_PERM", has_perm);
   l.flag("IDX64", idx64);
-  l.constant("SEGS", t.segs);
-  l.constant("BLOCK_R", t.rows);
-  l.constant("BLOCK_C", t.cols);
-  l.warps(static_cast<int>(t.num_warps));
-  l.grid(cdiv(S, t.segs), cdiv(C, t.cols));
+  tile_constants(l, t);
+  tile_launch(l, t, S, C);
   return with_outputs(l, launch, {S, C}, x.options(), s_out, s_arg);
 }
 
@@ -204,8 +224,7 @@ Result linear_segment_max(const at::Tensor& x, const at::Tensor& weight, const a
   l.tensor(x);
   l.tensor(weight);
   l.tensor(bias);
-  l.tensor(ptr);
-  l.tensor(has_perm ? *perm : ptr);
+  index_args(l, ptr, perm);
   const int s_out = l.output(x.scalar_type());
   const int s_arg = l.output(at::kLong);
   l.integer(S);
@@ -215,45 +234,39 @@ Result linear_segment_max(const at::Tensor& x, const at::Tensor& weight, const a
   l.flag("HAS_PERM", has_perm);
   l.flag("IS_F64", x.scalar_type() == at::kDouble);
   l.flag("IDX64", idx64);
-  l.constant("SEGS", t.segs);
-  l.constant("BLOCK_R", t.rows);
-  l.constant("BLOCK_C", t.cols);
+  tile_constants(l, t);
   l.constant("BLOCK_K", bk);
   l.text("DOT", cfg.dot);
-  l.warps(static_cast<int>(t.num_warps));
-  l.grid(cdiv(S, t.segs), cdiv(CMID, t.cols));
+  tile_launch(l, t, S, CMID);
   return with_outputs(l, launch, {S, CMID}, x.options(), s_out, s_arg);
 }
 
 namespace {
 
-// segment_mean_gather and segment_softmax: x-shaped output, the same arguments
-Result rowwise(const char* op, const char* kernel, const at::Tensor& x, const at::Tensor& ptr,
-               const std::optional<at::Tensor>& perm, const bool* log, bool launch) {
+// segment_mean_gather, segment_softmax and its backward: an x-shaped output after the
+// inputs (x; or grad_out and out), the same arguments otherwise
+Result rowwise(const std::string& config, const char* kernel,
+               std::initializer_list<const at::Tensor*> inputs, const at::Tensor& x,
+               const at::Tensor& ptr, const std::optional<at::Tensor>& perm, const bool* log,
+               bool launch) {
   int64_t S = 0, E = 0;
   SegConfig cfg;
-  if (!plain_segments(x, ptr, perm, launch, &S, &E) || !get_config(grouping(op, perm), &cfg))
-    return {};
+  if (!plain_segments(x, ptr, perm, launch, &S, &E) || !get_config(config, &cfg)) return {};
   const int64_t C = x.size(1);
-  const bool has_perm = perm.has_value();
   const Tile t = seg_tile(cfg, C, E, S, 1);
   Launch l(kernel, x.device().index());
-  l.tensor(x);
-  l.tensor(ptr);
-  l.tensor(has_perm ? *perm : ptr);
+  for (const at::Tensor* in : inputs) l.tensor(*in);
+  index_args(l, ptr, perm);
   const int s_out = l.output(x.scalar_type());
   l.integer(S);
   l.integer(E);
   l.constant("C", C);
-  l.flag("HAS_PERM", has_perm);
+  l.flag("HAS_PERM", perm.has_value());
   if (log != nullptr) l.flag("LOG", *log);
   l.flag("IS_F64", x.scalar_type() == at::kDouble);
   l.flag("IDX64", !fits_int32(E, C));
-  l.constant("SEGS", t.segs);
-  l.constant("BLOCK_R", t.rows);
-  l.constant("BLOCK_C", t.cols);
-  l.warps(static_cast<int>(t.num_warps));
-  l.grid(cdiv(S, t.segs), cdiv(C, t.cols));
+  tile_constants(l, t);
+  tile_launch(l, t, S, C);
   return with_outputs(l, launch, {E, C}, x.options(), s_out, -1);
 }
 
@@ -289,47 +302,24 @@ Result segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg, i
 Result segment_softmax_backward(const at::Tensor& grad_out, const at::Tensor& out,
                                 const at::Tensor& ptr, const std::optional<at::Tensor>& perm,
                                 bool log, bool launch) {
-  int64_t S = 0, E = 0;
-  SegConfig cfg;
-  if (!grad_out.defined() || !plain_segments(out, ptr, perm, launch, &S, &E) ||
-      !get_config(std::string("segment_softmax") + (perm.has_value() ? "/bwd_perm" : "/bwd_src"),
-                  &cfg))
+  if (!grad_out.defined() || !out.defined() || grad_out.scalar_type() != out.scalar_type() ||
+      grad_out.sizes() != out.sizes() || !grad_out.is_contiguous() ||
+      grad_out.device() != out.device())
     return {};
-  if (grad_out.scalar_type() != out.scalar_type() || grad_out.sizes() != out.sizes() ||
-      !grad_out.is_contiguous() || grad_out.device() != out.device())
-    return {};
-  const int64_t C = out.size(1);
-  const bool has_perm = perm.has_value();
-  const Tile t = seg_tile(cfg, C, E, S, 1);
-  Launch l("_softmax_bwd", out.device().index());
-  l.tensor(grad_out);
-  l.tensor(out);
-  l.tensor(ptr);
-  l.tensor(has_perm ? *perm : ptr);
-  const int s_gx = l.output(out.scalar_type());
-  l.integer(S);
-  l.integer(E);
-  l.constant("C", C);
-  l.flag("HAS_PERM", has_perm);
-  l.flag("LOG", log);
-  l.flag("IS_F64", out.scalar_type() == at::kDouble);
-  l.flag("IDX64", !fits_int32(E, C));
-  l.constant("SEGS", t.segs);
-  l.constant("BLOCK_R", t.rows);
-  l.constant("BLOCK_C", t.cols);
-  l.warps(static_cast<int>(t.num_warps));
-  l.grid(cdiv(S, t.segs), cdiv(C, t.cols));
-  return with_outputs(l, launch, {E, C}, out.options(), s_gx, -1);
+  return rowwise(grouping("segment_softmax", perm, "bwd_"), "_softmax_bwd", {&grad_out, &out},
+                 out, ptr, perm, &log, launch);
 }
 
 Result segment_mean_gather(const at::Tensor& x, const at::Tensor& ptr,
                            const std::optional<at::Tensor>& perm, bool launch) {
-  return rowwise("segment_mean_gather", "_mean_gather_kernel", x, ptr, perm, nullptr, launch);
+  return rowwise(grouping("segment_mean_gather", perm), "_mean_gather_kernel", {&x}, x, ptr, perm,
+                 nullptr, launch);
 }
 
 Result segment_softmax(const at::Tensor& x, const at::Tensor& ptr,
                        const std::optional<at::Tensor>& perm, bool log, bool launch) {
-  return rowwise("segment_softmax", "_softmax_fwd", x, ptr, perm, &log, launch);
+  return rowwise(grouping("segment_softmax", perm), "_softmax_fwd", {&x}, x, ptr, perm, &log,
+                 launch);
 }
 
 }  // namespace triton_native
