@@ -77,6 +77,32 @@ def test_same_key_reuses_the_compiled_kernel(fast):
     assert launch[9] is y and launch[10:] == (53, True, 16, 4)
 
 
+def test_empty_launch_hooks_are_not_called(fast, monkeypatch):
+    """Triton's launch hooks are HookChains, empty unless a profiler adds to them: an empty
+    one is passed as None (no launch metadata built, no call per launch); a chain with a
+    hook, or a plain callable, is passed with the metadata."""
+    from triton import knobs
+
+    fn, fk = fast
+    x = torch.zeros(64)
+    fk[(3,)](x, 37, True, C=16, B=4, num_warps=2)
+    ck = fn.plain[0][3]
+    chain = type(knobs.runtime.launch_enter_hook)
+    monkeypatch.setattr(knobs.runtime, "launch_enter_hook", chain())
+    monkeypatch.setattr(knobs.runtime, "launch_exit_hook", chain())
+    fk[(3,)](x, 37, True, C=16, B=4, num_warps=2)
+    assert ck.launches[-1][6:9] == (None, None, None)
+    enter, leave = chain(), chain()
+    enter.add(print)
+    monkeypatch.setattr(knobs.runtime, "launch_enter_hook", enter)
+    monkeypatch.setattr(knobs.runtime, "launch_exit_hook", leave)
+    fk[(3,)](x, 37, True, C=16, B=4, num_warps=2)
+    assert ck.launches[-1][6:9] == (("meta", (3,)), enter, None)
+    monkeypatch.setattr(knobs.runtime, "launch_exit_hook", len)
+    fk[(3,)](x, 37, True, C=16, B=4, num_warps=2)
+    assert ck.launches[-1][7:9] == (enter, len)
+
+
 @pytest.mark.parametrize("change", [
     dict(C=32),                     # a constexpr's value
     dict(num_warps=4),              # a launch option

@@ -129,6 +129,19 @@ def _cached(fn):
     return fk
 
 
+def _hooks(runtime):
+    """Triton's launch enter and exit hooks, each None where it has nothing to call: they are
+    HookChains, empty unless a profiler added to them (Triton 3.6), and the compiled launcher
+    calls any hook that is not None, with launch metadata built for it, on every launch."""
+    enter = runtime.launch_enter_hook
+    if enter is not None and not getattr(enter, "calls", True):
+        enter = None
+    leave = runtime.launch_exit_hook
+    if leave is not None and not getattr(leave, "calls", True):
+        leave = None
+    return enter, leave
+
+
 def arg_key(a, constexpr: bool):
     """The part of the launch key for one argument of the generic path (module doc), or
     _UNCACHEABLE."""
@@ -221,10 +234,10 @@ class FastKernel:
         g1 = grid[1] if len(grid) > 1 else 1
         g2 = grid[2] if len(grid) > 2 else 1
         stream = torch._C._cuda_getCurrentRawStream(parts[0])
-        enter = kn.runtime.launch_enter_hook
+        enter, leave = _hooks(kn.runtime)
         meta = None if enter is None else ck.launch_metadata(grid, stream, *args, *tail)
-        ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter,
-               kn.runtime.launch_exit_hook, *args, *tail)
+        ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter, leave,
+               *args, *tail)
         cap = getattr(_CAPTURE, "launches", None)
         if cap is not None:
             cap.append((self.fn, grid, args, kwargs, ck, parts[0]))
@@ -281,8 +294,8 @@ class FastKernel:
         g1 = grid[1] if len(grid) > 1 else 1
         g2 = grid[2] if len(grid) > 2 else 1
         stream = torch._C._cuda_getCurrentRawStream(device)
-        enter = kn.runtime.launch_enter_hook
+        enter, leave = _hooks(kn.runtime)
         meta = None if enter is None else ck.launch_metadata(grid, stream, *full)
-        ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter,
-               kn.runtime.launch_exit_hook, *full)
+        ck.run(grid[0], g1, g2, stream, ck.function, ck.packed_metadata, meta, enter, leave,
+               *full)
         return ck
