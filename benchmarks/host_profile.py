@@ -4,9 +4,10 @@ the ops are host-bound on the GPU (issue 5: the Triton ops at 1.5-2.5x the compi
     python benchmarks/host_profile.py [--calls 300] [--ops segment_max softmax_perm ...]
 
 For each case: host microseconds per call (no GPU wait inside the loop; one sync at the end)
-of the public function on the compiled and on the Triton backend, of the Triton op body alone,
-and of the bare kernel launch; then a cProfile of the Triton public call (functions by own
-time), which names what the Python path spends beyond the launch.
+of the public function on the compiled and on the Triton backend (with the Triton ops' C++ host
+path, and with the Python one: launch mode "fast", column "triton-py"), and of the bare kernel
+launch; then a cProfile of the Triton public call (functions by own time), which names what the
+Python path spends beyond the launch.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
+import eswn_ops.triton as T  # noqa: E402
 from benchmarks._timing import cuda_time, host_us, kernel_times  # noqa: E402
 from benchmarks.ops_gpu import graph  # noqa: E402
 
@@ -57,12 +59,21 @@ def main(argv=None):
         for name in names:
             fn = cases[name]
             line = f"  {name:<20}"
-            for be in ("compiled", "triton"):
-                with eswn_ops.backend(be):
-                    host = host_us(fn, args.calls)
-                    iso = 1e3 * cuda_time(fn)  # one call, GPU idle before it (ops_gpu.py)
-                    gpu = sum(kernel_times(fn, runs=20)[0].values())
-                line += f" {be} host {host:6.1f} iso {iso:6.1f} gpu {gpu:6.1f} |"
+            # the Triton op with its C++ host path (launch mode "native", the default) and
+            # with the Python one ("fast"), in the same run
+            for be, mode, label in (("compiled", None, "compiled"), ("triton", None, "triton"),
+                                    ("triton", "fast", "triton-py")):
+                old_mode = T.get_launch_mode()
+                if mode is not None:
+                    T.set_launch_mode(mode)
+                try:
+                    with eswn_ops.backend(be):
+                        host = host_us(fn, args.calls)
+                        iso = 1e3 * cuda_time(fn)  # one call, GPU idle before it (ops_gpu.py)
+                        gpu = sum(kernel_times(fn, runs=20)[0].values())
+                finally:
+                    T.set_launch_mode(old_mode)
+                line += f" {label} host {host:6.1f} iso {iso:6.1f} gpu {gpu:6.1f} |"
             print(line, flush=True)
         # the bare launch of the segment_max kernel, as the op body makes it
         U = sys.modules["eswn_ops.triton._utils"]
