@@ -23,6 +23,10 @@ How. ``NativeOp(...)(body, args)`` is what the eager path of those ops calls:
 * the C++ plan reads the ops' CONFIG entries as they were pushed to it; a changed entry (a tuner
   trying settings) is pushed again before the next call (compared on every call).
 
+segment_max_backward and segment_softmax_backward have the same path, opt-in (``BACKWARD``,
+ESWN_TRITON_NATIVE_BACKWARD=1) until it has run on a card; linear_segment_max_backward, which
+makes four launches, keeps the Python path.
+
 The native path is skipped (the Python body runs) when the launch mode is not "native"
 (``set_launch_mode``, ESWN_TRITON_LAUNCH), when Triton's launch hooks are set (profilers that
 want to see every launch through Triton), when ``_utils.FORCE_INT64`` is on (tests), and when
