@@ -17,9 +17,12 @@ namespace {
 // not handled here: None
 py::object to_python(tn::Result r) {
   switch (r.kind) {
-    case tn::Result::kLaunched:
+    case tn::Result::kLaunched: {
       if (r.outputs.size() == 1) return py::cast(std::move(r.outputs[0]));
-      return py::make_tuple(std::move(r.outputs[0]), std::move(r.outputs[1]));
+      py::tuple t(r.outputs.size());
+      for (size_t i = 0; i < r.outputs.size(); ++i) t[i] = py::cast(std::move(r.outputs[i]));
+      return std::move(t);
+    }
     case tn::Result::kMiss:
       return py::str(r.check);
     default:
@@ -92,6 +95,13 @@ PYBIND11_MODULE(_C, m) {
         },
         py::arg("grad_out"), py::arg("out"), py::arg("ptr"), py::arg("perm") = py::none(),
         py::arg("log") = false, py::arg("launch") = true);
+  m.def("triton_linear_segment_max_backward",
+        [](const at::Tensor& g, const at::Tensor& arg, const at::Tensor& x, const at::Tensor& w,
+           bool launch) {
+          return to_python(tn::linear_segment_max_backward(g, arg, x, w, launch));
+        },
+        py::arg("grad_out"), py::arg("arg"), py::arg("x"), py::arg("weight"),
+        py::arg("launch") = true);
   m.def("triton_segment_softmax",
         [](const at::Tensor& x, const at::Tensor& ptr, const OptT& perm, bool log, bool launch) {
           return to_python(tn::segment_softmax(x, ptr, perm, log, launch));

@@ -310,6 +310,111 @@ Result segment_softmax_backward(const at::Tensor& grad_out, const at::Tensor& ou
                  out, ptr, perm, &log, launch);
 }
 
+Result linear_segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg,
+                                   const at::Tensor& x, const at::Tensor& weight, bool launch) {
+  if (!grad_out.defined() || !arg.defined() || !x.defined() || !weight.defined() ||
+      (launch && !grad_out.is_cuda()))
+    return {};
+  const at::Device dev = grad_out.device();
+  if (grad_out.dim() != 2 || !is_float(grad_out) || !grad_out.is_contiguous() || x.dim() != 2 ||
+      weight.dim() != 2 || x.scalar_type() != grad_out.scalar_type() ||
+      weight.scalar_type() != grad_out.scalar_type() || !x.is_contiguous() ||
+      !weight.is_contiguous() || x.device() != dev || weight.device() != dev ||
+      arg.scalar_type() != at::kLong || !arg.is_contiguous() || arg.sizes() != grad_out.sizes() ||
+      arg.device() != dev)
+    return {};
+  const int64_t S = grad_out.size(0), CMID = grad_out.size(1);
+  const int64_t E = x.size(0), CIN = x.size(1);
+  if (S == 0 || CMID == 0 || CIN == 0 || E == 0 || weight.size(0) != CMID ||
+      weight.size(1) != CIN)
+    return {};
+  const bool f64 = x.scalar_type() == at::kDouble;
+  const c10::ScalarType acc = f64 ? at::kDouble : at::kFloat;
+  const c10::DeviceIndex di = dev.index();
+  // grad_x: the whole Cmid in one block (_utils.block_c with a cap of 2**30)
+  const int64_t bcf = pow2(CMID);
+  const int64_t bk = std::max<int64_t>(
+      1, std::min(pow2(CIN), std::max<int64_t>(1, std::min<int64_t>(64, 4096 / bcf))));
+  Launch lx("_lsm_bwd_x", di);
+  lx.tensor(grad_out);
+  lx.tensor(arg);
+  lx.tensor(weight);
+  const int s_gx = lx.output(x.scalar_type());
+  lx.integer(E);
+  lx.integer(CIN);
+  lx.integer(CMID);
+  lx.flag("IS_F64", f64);
+  lx.constant("BLOCK_C", bcf);
+  lx.constant("BLOCK_K", bk);
+  lx.warps(4);
+  lx.grid(S, cdiv(CIN, bk));
+  // the weight and bias partials: nch chunks of segments, then summed in chunk order
+  int64_t nch = std::max<int64_t>(1, std::min<int64_t>(cdiv(S, 16), 256));
+  const int64_t chunk = cdiv(S, nch);
+  nch = cdiv(S, chunk);
+  const int64_t bc = std::max<int64_t>(1, std::min<int64_t>(pow2(CMID), 32));
+  const int64_t bk2 = std::max<int64_t>(1, std::min<int64_t>(pow2(CIN), 64));
+  Launch lw("_lsm_bwd_w_partial", di);
+  lw.tensor(grad_out);
+  lw.tensor(arg);
+  lw.tensor(x);
+  const int s_pw = lw.output(acc);
+  const int s_pb = lw.output(acc);
+  lw.integer(S);
+  lw.integer(E);
+  lw.integer(CIN);
+  lw.integer(CMID);
+  lw.integer(chunk);
+  lw.flag("IS_F64", f64);
+  lw.constant("BLOCK_C", bc);
+  lw.constant("BLOCK_K", bk2);
+  lw.warps(4);
+  lw.grid(nch, cdiv(CMID, bc), cdiv(CIN, bk2));
+  Launch sw("_sum_chunks", di), sb("_sum_chunks", di);
+  const int s_sw_in = sw.output(acc), s_sw_out = sw.output(weight.scalar_type());
+  const int s_sb_in = sb.output(acc), s_sb_out = sb.output(weight.scalar_type());
+  for (auto* l : {&sw, &sb}) {
+    l->integer(nch);
+    l->integer(l == &sw ? CMID * CIN : CMID);
+    l->constant("BLOCK", 256);
+    l->warps(4);
+    l->grid(cdiv(l == &sw ? CMID * CIN : CMID, 256));
+  }
+  Result r;
+  std::string checks;
+  bool missing = false;
+  for (Launch* l : {&lx, &lw, &sw, &sb}) {
+    if (!checks.empty()) checks += '\n';
+    checks += l->check();
+    if (!launch) continue;
+    const Launch::Found f = l->find();
+    if (f == Launch::Found::kRefused) return {};
+    missing = missing || f == Launch::Found::kMissing;
+  }
+  if (!launch || missing) {
+    r.kind = Result::kMiss;
+    r.check = checks;
+    return r;
+  }
+  const at::TensorOptions opt = x.options();
+  at::Tensor grad_x = at::zeros({E, CIN}, opt);
+  at::Tensor pw = at::empty({nch, CMID, CIN}, opt.dtype(acc));
+  at::Tensor pb = at::empty({nch, CMID}, opt.dtype(acc));
+  at::Tensor grad_w = at::empty({CMID, CIN}, weight.options());
+  at::Tensor grad_b = at::empty({CMID}, weight.options());
+  lx.bind(s_gx, grad_x);
+  lw.bind(s_pw, pw);
+  lw.bind(s_pb, pb);
+  sw.bind(s_sw_in, pw);
+  sw.bind(s_sw_out, grad_w);
+  sb.bind(s_sb_in, pb);
+  sb.bind(s_sb_out, grad_b);
+  for (Launch* l : {&lx, &lw, &sw, &sb}) l->launch();
+  r.kind = Result::kLaunched;
+  r.outputs = {grad_x, grad_w, grad_b};
+  return r;
+}
+
 Result segment_mean_gather(const at::Tensor& x, const at::Tensor& ptr,
                            const std::optional<at::Tensor>& perm, bool launch) {
   return rowwise(grouping("segment_mean_gather", perm), "_mean_gather_kernel", {&x}, x, ptr, perm,

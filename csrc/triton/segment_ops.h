@@ -57,6 +57,10 @@ Result segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg, i
 Result segment_softmax_backward(const at::Tensor& grad_out, const at::Tensor& out,
                                 const at::Tensor& ptr, const std::optional<at::Tensor>& perm,
                                 bool log, bool launch);
+// four launches (grad_x; the weight and bias partials per chunk of segments; their two sums in
+// a fixed order); on a miss, check holds the four planned launches, one per line
+Result linear_segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg,
+                                   const at::Tensor& x, const at::Tensor& weight, bool launch);
 
 }  // namespace triton_native
 }  // namespace eswn_ops

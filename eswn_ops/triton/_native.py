@@ -23,9 +23,9 @@ How. ``NativeOp(...)(body, args)`` is what the eager path of those ops calls:
 * the C++ plan reads the ops' CONFIG entries as they were pushed to it; a changed entry (a tuner
   trying settings) is pushed again before the next call (compared on every call).
 
-segment_max_backward and segment_softmax_backward have the same path, opt-in (``BACKWARD``,
-ESWN_TRITON_NATIVE_BACKWARD=1) until it has run on a card; linear_segment_max_backward, which
-makes four launches, keeps the Python path.
+The backward ops (segment_max_backward, segment_softmax_backward, linear_segment_max_backward,
+whose four launches are planned, compared and registered together) have the same path, opt-in
+(``BACKWARD``, ESWN_TRITON_NATIVE_BACKWARD=1) until it has run on a card.
 
 The native path is skipped (the Python body runs) when the launch mode is not "native"
 (``set_launch_mode``, ESWN_TRITON_LAUNCH), when Triton's launch hooks are set (profilers that
@@ -59,8 +59,8 @@ def _load():
 
 
 _C = _load()
-# the backward ops' C++ host path (segment_max_backward, segment_softmax_backward): off until it
-# has run on a card; ESWN_TRITON_NATIVE_BACKWARD=1 at import, or BACKWARD[0] = True, turns it on
+# the backward ops' C++ host path: off until it has run on a card; ESWN_TRITON_NATIVE_BACKWARD=1
+# at import, or BACKWARD[0] = True, turns it on
 BACKWARD = [os.environ.get("ESWN_TRITON_NATIVE_BACKWARD", "0") == "1"]
 _KEEP: list = []  # the CompiledKernels whose CUfunctions are registered: kept alive
 REFUSED: list = []  # (planned, Python launch) per refused key: what differed
@@ -137,33 +137,45 @@ def _params(fn, ck) -> Optional[str]:
     return "".join(out)
 
 
+def _admissible(plan: str, launch) -> bool:
+    """Whether a captured launch (fn, grid, args, kwargs, CompiledKernel, device) is the planned
+    one and a plain launch (no cluster, no scratch, no cooperative or PDL launch) of a kernel
+    loaded for the key's device."""
+    fn, grid, args, kwargs, ck, device = launch
+    md = getattr(ck, "metadata", None)
+    return (md is not None and launch_string(fn, grid, args, kwargs) == plan
+            and _params(fn, ck) is not None and bool(getattr(ck, "function", None))
+            and getattr(md, "num_ctas", 1) == 1 and not getattr(md, "global_scratch_size", 0)
+            and not getattr(md, "profile_scratch_size", 0)
+            and not getattr(md, "launch_cooperative_grid", False)
+            and not getattr(md, "launch_pdl", False)
+            and plan.split("|", 2)[1] == f"d{device}")
+
+
 def _register(planned: str, launches) -> bool:
-    """Register the one captured launch's kernel under the planned key if it is the planned
-    launch and a plain one (no cluster, no scratch, no cooperative or PDL launch); refuse the
-    key otherwise. Nothing captured (the launch bypassed the cached path): neither."""
-    key = planned.split("#", 1)[0]
+    """Register the captured launches' kernels under the planned keys (one planned launch per
+    line, in order) if every launch is its planned one (``_admissible``); refuse the keys
+    otherwise. Nothing captured (the launches bypassed the cached path): neither."""
+    plans = planned.split("\n")
+    keys = [p.split("#", 1)[0] for p in plans]
     if not launches:  # the body launched past the cached path (jit mode, a test's stand-in)
         return False
-    made = launch_string(*launches[0][:4]) if len(launches) == 1 else None
-    ck = launches[0][4] if len(launches) == 1 else None
-    md = getattr(ck, "metadata", None)
-    params = _params(launches[0][0], ck) if md is not None else None
-    ok = (made == planned and params is not None and getattr(ck, "function", None)
-          and getattr(md, "num_ctas", 1) == 1 and not getattr(md, "global_scratch_size", 0)
-          and not getattr(md, "profile_scratch_size", 0)
-          and not getattr(md, "launch_cooperative_grid", False)
-          and not getattr(md, "launch_pdl", False)
-          # the kernel was loaded for the device it launched on: the key's device
-          and key.split("|", 2)[1] == f"d{launches[0][5]}")
-    if not ok:
-        _C.triton_refuse(key)
-        REFUSED.append((planned, made))
-        warnings.warn(f"eswn_ops: the C++ host path of Triton kernel {key.split('|')[0]} does "
-                      f"not reproduce its Python launch (planned {planned}, launched {made}); "
-                      "that call shape keeps the Python path", RuntimeWarning, stacklevel=3)
+    if len(launches) != len(plans) or not all(map(_admissible, plans, launches)):
+        made = [launch_string(*la[:4]) for la in launches]
+        for key in keys:
+            _C.triton_refuse(key)
+        REFUSED.append((planned, "\n".join(str(m) for m in made)))
+        warnings.warn(f"eswn_ops: the C++ host path of Triton kernel(s) "
+                      f"{', '.join(sorted({k.split('|')[0] for k in keys}))} does not reproduce "
+                      f"its Python launch (planned {planned}, launched {made}); that call shape "
+                      "keeps the Python path", RuntimeWarning, stacklevel=3)
         return False
-    _C.triton_register(key, int(ck.function), int(md.num_warps), int(md.shared), params)
-    _KEEP.append(ck)
+    for key, la in zip(keys, launches):
+        fn, ck = la[0], la[4]
+        md = ck.metadata
+        _C.triton_register(key, int(ck.function), int(md.num_warps), int(md.shared),
+                           _params(fn, ck))
+        _KEEP.append(ck)
     return True
 
 

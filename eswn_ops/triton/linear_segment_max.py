@@ -238,7 +238,7 @@ def _lsm_backward_op(grad_out: Tensor, arg: Tensor, x: Tensor,
     BCF = block_c(CMID, cap=1 << 30)  # whole Cmid in one block (representative trick)
     BK = block_c(CIN, cap=max(1, min(64, 4096 // BCF)))
     launcher(_lsm_bwd_x)[(S, cdiv(CIN, BK))](
-        g, a, w, grad_x, E, CIN, CMID, IS_F64=f64, BLOCK_C=BCF, BLOCK_K=BK)
+        g, a, w, grad_x, E, CIN, CMID, IS_F64=f64, BLOCK_C=BCF, BLOCK_K=BK, num_warps=4)
     # grad_weight / grad_bias: two-stage fixed-order reduction over segments
     nch = torch.sym_max(1, torch.sym_min(cdiv(S, 16), 256))
     chunk = cdiv(S, nch)
@@ -248,12 +248,14 @@ def _lsm_backward_op(grad_out: Tensor, arg: Tensor, x: Tensor,
     BC = block_c(CMID, cap=32)
     BK2 = block_c(CIN, cap=64)
     launcher(_lsm_bwd_w_partial)[(nch, cdiv(CMID, BC), cdiv(CIN, BK2))](
-        g, a, x, pw, pb, S, E, CIN, CMID, chunk, IS_F64=f64, BLOCK_C=BC, BLOCK_K=BK2)
+        g, a, x, pw, pb, S, E, CIN, CMID, chunk, IS_F64=f64, BLOCK_C=BC, BLOCK_K=BK2,
+        num_warps=4)
     grad_w = torch.empty((CMID, CIN), dtype=weight.dtype, device=x.device)
     grad_b = torch.empty((CMID,), dtype=weight.dtype, device=x.device)
     BLK = 256
-    launcher(_sum_chunks)[(cdiv(CMID * CIN, BLK),)](pw, grad_w, nch, CMID * CIN, BLOCK=BLK)
-    launcher(_sum_chunks)[(cdiv(CMID, BLK),)](pb, grad_b, nch, CMID, BLOCK=BLK)
+    launcher(_sum_chunks)[(cdiv(CMID * CIN, BLK),)](pw, grad_w, nch, CMID * CIN, BLOCK=BLK,
+                                                    num_warps=4)
+    launcher(_sum_chunks)[(cdiv(CMID, BLK),)](pb, grad_b, nch, CMID, BLOCK=BLK, num_warps=4)
     return grad_x, grad_w, grad_b
 
 
@@ -289,8 +291,15 @@ def linear_segment_max(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
     return torch.ops.eswn_ops.triton_linear_segment_max(x, weight, bias, ptr, perm)
 
 
+# the backward's C++ host path: opt-in until it has run on a card (_native.BACKWARD)
+_NATIVE_BWD = native_op("linear_segment_max_backward", "triton_linear_segment_max_backward",
+                        None, groups=(), opt_in=True)
+
+
 def linear_segment_max_backward(grad_out: Tensor, arg: Tensor, x: Tensor,
                                 weight: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     if eager_ok(grad_out, arg, x, weight):
+        if _NATIVE_BWD is not None:
+            return _NATIVE_BWD(_lsm_backward_op.body, (grad_out, arg, x, weight))
         return _lsm_backward_op.body(grad_out, arg, x, weight)
     return torch.ops.eswn_ops.triton_linear_segment_max_backward(grad_out, arg, x, weight)
