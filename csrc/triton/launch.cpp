@@ -16,17 +16,10 @@ namespace eswn_ops {
 namespace triton_native {
 namespace {
 
-struct Entry {
-  void* function;
-  int num_warps;
-  int shared;
-  std::string params;
-};
-
 // Read on every call, written once per specialization: a shared lock keeps reads parallel.
 std::shared_mutex registry_mutex;
-std::unordered_map<std::string, Entry>& registry() {
-  static auto* r = new std::unordered_map<std::string, Entry>();  // never destroyed: kernels
+std::unordered_map<std::string, Kernel>& registry() {
+  static auto* r = new std::unordered_map<std::string, Kernel>();  // never destroyed: kernels
   return *r;                                                       // may launch at exit
 }
 
@@ -117,7 +110,6 @@ void Launch::text(const char* name, const std::string& v) {
 }
 
 void Launch::warps(int num_warps) {
-  num_warps_ = num_warps;
   key_ += '|';
   key_ += consts_;
   key_ += "|nw=";
@@ -148,9 +140,8 @@ Launch::Found Launch::find() {
   std::shared_lock<std::shared_mutex> lock(registry_mutex);
   auto it = registry().find(key_);
   if (it == registry().end()) return Found::kMissing;
-  const Entry& e = it->second;
-  if (e.function == nullptr) return Found::kRefused;
-  kernel_ = Kernel{e.function, e.num_warps, e.shared, e.params};
+  if (it->second.function == nullptr) return Found::kRefused;
+  kernel_ = it->second;
   return Found::kHit;
 }
 
@@ -225,12 +216,12 @@ void register_kernel(const std::string& key, uint64_t function, int num_warps, i
   for (char c : params)
     TORCH_CHECK(c == 'p' || c == 'i' || c == 'l' || c == '-', "eswn_ops: bad params ", params);
   std::unique_lock<std::shared_mutex> lock(registry_mutex);
-  registry()[key] = Entry{reinterpret_cast<void*>(function), num_warps, shared, params};
+  registry()[key] = Kernel{reinterpret_cast<void*>(function), num_warps, shared, params};
 }
 
 void refuse_kernel(const std::string& key) {
   std::unique_lock<std::shared_mutex> lock(registry_mutex);
-  registry()[key] = Entry{nullptr, 0, 0, std::string()};
+  registry()[key] = Kernel{};
 }
 
 int64_t registered_count() {

@@ -29,6 +29,15 @@
 namespace eswn_ops {
 namespace triton_native {
 
+// A kernel that Triton compiled and loaded, as registered and launched; a null function marks
+// a key refused by the Python side
+struct Kernel {
+  void* function = nullptr;
+  int num_warps = 0;
+  int shared = 0;
+  std::string params;  // per runtime argument: see register_kernel
+};
+
 // One planned launch: builds the key as the kernel's runtime arguments and constexprs are
 // added in the kernel's parameter order, then launches the registered kernel, if any.
 class Launch {
@@ -63,18 +72,11 @@ class Launch {
     int64_t value;
     bool is_ptr;
   };
-  struct Kernel {
-    void* function = nullptr;
-    int num_warps = 0;
-    int shared = 0;
-    std::string params;
-  };
   Kernel kernel_;
   std::string key_;
   std::string consts_;
   std::vector<Arg> args_;
   int64_t grid_[3] = {1, 1, 1};
-  int num_warps_ = 0;
   c10::DeviceIndex device_;
 };
 

@@ -43,6 +43,17 @@ int64_t pow2(int64_t n) {
   return p;
 }
 
+// _utils.block_c: the channel block, next power of two of c capped at cap
+int64_t block_c(int64_t c, int64_t cap) {
+  return std::max<int64_t>(1, std::min(pow2(std::max<int64_t>(c, 1)), cap));
+}
+
+// _utils.block_rows: rows per tile so that BLOCK_R * BLOCK_C stays near budget
+int64_t block_rows(int64_t bc, int64_t budget, int64_t cap) {
+  const int64_t r = std::max<int64_t>(1, budget / std::max<int64_t>(bc, 1));
+  return std::max<int64_t>(1, std::min(pow2(r), cap));
+}
+
 // _utils.fits_int32: the product of the extents (each at least 1) below 2**31
 bool fits_int32(int64_t a, int64_t b) {
   const int64_t lim = int64_t(1) << 31;
@@ -57,7 +68,7 @@ struct Tile {
 
 // _utils.seg_tile for concrete sizes (S > 0)
 Tile seg_tile(const SegConfig& cfg, int64_t C, int64_t E, int64_t S, int64_t min_c) {
-  const int64_t bc = std::max(min_c, std::min(pow2(std::max<int64_t>(C, 1)), cfg.max_c));
+  const int64_t bc = std::max(min_c, block_c(C, cfg.max_c));
   const double avg = std::max(static_cast<double>(E) / static_cast<double>(S), 1.0);
   int64_t br = pow2(static_cast<int64_t>(avg * cfg.row_factor + 0.999));
   br = std::max(cfg.min_r, std::min(br, cfg.max_r));
@@ -94,25 +105,27 @@ bool plain_segments(const at::Tensor& x, const at::Tensor& ptr,
   return *E > 0 && x.size(1) > 0;
 }
 
-// plan only (launch false), or look the planned kernel up: allocate the outputs and launch on a
-// hit, give the plan back on a miss, leave the call to Python where the kernel was refused
-Result finish(Launch& l, bool launch) {
+// plan only (launch false), or look the planned kernels up: kLaunched when every one is
+// registered (the caller allocates the outputs and launches), the plans on a miss (one per
+// line), kNotHandled where any was refused (the Python path serves it)
+Result finish(std::initializer_list<Launch*> launches, bool launch) {
   Result r;
-  if (!launch) {
-    r.kind = Result::kMiss;
-    r.check = l.check();
+  bool missing = !launch;
+  if (launch) {
+    for (Launch* l : launches) {
+      const Launch::Found f = l->find();
+      if (f == Launch::Found::kRefused) return r;
+      missing = missing || f == Launch::Found::kMissing;
+    }
+  }
+  if (!missing) {
+    r.kind = Result::kLaunched;
     return r;
   }
-  switch (l.find()) {
-    case Launch::Found::kHit:
-      r.kind = Result::kLaunched;
-      break;
-    case Launch::Found::kMissing:
-      r.kind = Result::kMiss;
-      r.check = l.check();
-      break;
-    default:
-      break;
+  r.kind = Result::kMiss;
+  for (Launch* l : launches) {
+    if (!r.check.empty()) r.check += '\n';
+    r.check += l->check();
   }
   return r;
 }
@@ -121,7 +134,7 @@ Result finish(Launch& l, bool launch) {
 // allocated, bound to their slots and the kernel launched
 Result with_outputs(Launch& l, bool launch, at::IntArrayRef shape, const at::TensorOptions& opt,
                     int s_out, int s_arg, bool zero = false) {
-  Result r = finish(l, launch);
+  Result r = finish({&l}, launch);
   if (r.kind != Result::kLaunched) return r;
   at::Tensor out = zero ? at::zeros(shape, opt) : at::empty(shape, opt);
   l.bind(s_out, out);
@@ -281,10 +294,8 @@ Result segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg, i
     return {};
   const int64_t S = grad_out.size(0), C = grad_out.size(1);
   if (S == 0 || C == 0 || num_rows <= 0) return {};
-  // _utils.block_c and block_rows(BC, budget=4096, cap=128)
-  const int64_t bc = std::max<int64_t>(1, std::min<int64_t>(pow2(C), 128));
-  const int64_t bs = std::max<int64_t>(1, std::min<int64_t>(pow2(std::max<int64_t>(1, 4096 / bc)),
-                                                            128));
+  const int64_t bc = block_c(C, 128);
+  const int64_t bs = block_rows(bc, 4096, 128);
   Launch l("_segment_max_bwd", grad_out.device().index());
   l.tensor(grad_out);
   l.tensor(arg);
@@ -331,10 +342,9 @@ Result linear_segment_max_backward(const at::Tensor& grad_out, const at::Tensor&
   const bool f64 = x.scalar_type() == at::kDouble;
   const c10::ScalarType acc = f64 ? at::kDouble : at::kFloat;
   const c10::DeviceIndex di = dev.index();
-  // grad_x: the whole Cmid in one block (_utils.block_c with a cap of 2**30)
-  const int64_t bcf = pow2(CMID);
-  const int64_t bk = std::max<int64_t>(
-      1, std::min(pow2(CIN), std::max<int64_t>(1, std::min<int64_t>(64, 4096 / bcf))));
+  // grad_x: the whole Cmid in one block
+  const int64_t bcf = block_c(CMID, int64_t(1) << 30);
+  const int64_t bk = block_c(CIN, std::max<int64_t>(1, std::min<int64_t>(64, 4096 / bcf)));
   Launch lx("_lsm_bwd_x", di);
   lx.tensor(grad_out);
   lx.tensor(arg);
@@ -352,8 +362,8 @@ Result linear_segment_max_backward(const at::Tensor& grad_out, const at::Tensor&
   int64_t nch = std::max<int64_t>(1, std::min<int64_t>(cdiv(S, 16), 256));
   const int64_t chunk = cdiv(S, nch);
   nch = cdiv(S, chunk);
-  const int64_t bc = std::max<int64_t>(1, std::min<int64_t>(pow2(CMID), 32));
-  const int64_t bk2 = std::max<int64_t>(1, std::min<int64_t>(pow2(CIN), 64));
+  const int64_t bc = block_c(CMID, 32);
+  const int64_t bk2 = block_c(CIN, 64);
   Launch lw("_lsm_bwd_w_partial", di);
   lw.tensor(grad_out);
   lw.tensor(arg);
@@ -380,22 +390,8 @@ Result linear_segment_max_backward(const at::Tensor& grad_out, const at::Tensor&
     l->warps(4);
     l->grid(cdiv(l == &sw ? CMID * CIN : CMID, 256));
   }
-  Result r;
-  std::string checks;
-  bool missing = false;
-  for (Launch* l : {&lx, &lw, &sw, &sb}) {
-    if (!checks.empty()) checks += '\n';
-    checks += l->check();
-    if (!launch) continue;
-    const Launch::Found f = l->find();
-    if (f == Launch::Found::kRefused) return {};
-    missing = missing || f == Launch::Found::kMissing;
-  }
-  if (!launch || missing) {
-    r.kind = Result::kMiss;
-    r.check = checks;
-    return r;
-  }
+  Result r = finish({&lx, &lw, &sw, &sb}, launch);
+  if (r.kind != Result::kLaunched) return r;
   const at::TensorOptions opt = x.options();
   at::Tensor grad_x = at::zeros({E, CIN}, opt);
   at::Tensor pw = at::empty({nch, CMID, CIN}, opt.dtype(acc));
@@ -410,7 +406,6 @@ Result linear_segment_max_backward(const at::Tensor& grad_out, const at::Tensor&
   sb.bind(s_sb_in, pb);
   sb.bind(s_sb_out, grad_b);
   for (Launch* l : {&lx, &lw, &sw, &sb}) l->launch();
-  r.kind = Result::kLaunched;
   r.outputs = {grad_x, grad_w, grad_b};
   return r;
 }
