@@ -129,17 +129,18 @@ def _cached(fn):
     return fk
 
 
+def active_hook(hook):
+    """A Triton launch hook, or None where it has nothing to call: Triton 3.6's hooks are
+    HookChains, empty unless a profiler added to them, and the compiled launcher calls any hook
+    that is not None, with launch metadata built for it, on every launch."""
+    if hook is not None and not getattr(hook, "calls", True):
+        return None
+    return hook
+
+
 def _hooks(runtime):
-    """Triton's launch enter and exit hooks, each None where it has nothing to call: they are
-    HookChains, empty unless a profiler added to them (Triton 3.6), and the compiled launcher
-    calls any hook that is not None, with launch metadata built for it, on every launch."""
-    enter = runtime.launch_enter_hook
-    if enter is not None and not getattr(enter, "calls", True):
-        enter = None
-    leave = runtime.launch_exit_hook
-    if leave is not None and not getattr(leave, "calls", True):
-        leave = None
-    return enter, leave
+    """Triton's launch enter and exit hooks, each as ``active_hook`` gives it."""
+    return active_hook(runtime.launch_enter_hook), active_hook(runtime.launch_exit_hook)
 
 
 def arg_key(a, constexpr: bool):

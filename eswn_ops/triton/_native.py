@@ -213,9 +213,9 @@ class NativeOp:
         return True
 
     def __call__(self, body: Callable, args: tuple):
-        hook = knobs.runtime.launch_enter_hook  # a HookChain: set when it has calls
         if (_launch._MODE[0] != "native" or U.FORCE_INT64 or (self.opt_in and not BACKWARD[0])
-                or (hook is not None and getattr(hook, "calls", True)) or not self._sync()):
+                or _launch.active_hook(knobs.runtime.launch_enter_hook) is not None
+                or not self._sync()):
             return body(*args)
         r = self.native(*args)
         if r is None:
