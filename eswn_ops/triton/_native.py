@@ -137,30 +137,33 @@ def _params(fn, ck) -> Optional[str]:
     return "".join(out)
 
 
-def _admissible(plan: str, launch) -> bool:
-    """Whether a captured launch (fn, grid, args, kwargs, CompiledKernel, device) is the planned
-    one and a plain launch (no cluster, no scratch, no cooperative or PDL launch) of a kernel
-    loaded for the key's device."""
+def _admitted_params(plan: str, launch) -> Optional[str]:
+    """The kernel's parameters (``_params``) if a captured launch (fn, grid, args, kwargs,
+    CompiledKernel, device) is the planned one and a plain launch (no cluster, no scratch, no
+    cooperative or PDL launch) of a kernel loaded for the key's device; else None."""
     fn, grid, args, kwargs, ck, device = launch
     md = getattr(ck, "metadata", None)
-    return (md is not None and launch_string(fn, grid, args, kwargs) == plan
-            and _params(fn, ck) is not None and bool(getattr(ck, "function", None))
+    if not (md is not None and launch_string(fn, grid, args, kwargs) == plan
+            and bool(getattr(ck, "function", None))
             and getattr(md, "num_ctas", 1) == 1 and not getattr(md, "global_scratch_size", 0)
             and not getattr(md, "profile_scratch_size", 0)
             and not getattr(md, "launch_cooperative_grid", False)
             and not getattr(md, "launch_pdl", False)
-            and plan.split("|", 2)[1] == f"d{device}")
+            and plan.split("|", 2)[1] == f"d{device}"):
+        return None
+    return _params(fn, ck)
 
 
 def _register(planned: str, launches) -> bool:
     """Register the captured launches' kernels under the planned keys (one planned launch per
-    line, in order) if every launch is its planned one (``_admissible``); refuse the keys
+    line, in order) if every launch is its planned one (``_admitted_params``); refuse the keys
     otherwise. Nothing captured (the launches bypassed the cached path): neither."""
     plans = planned.split("\n")
     keys = [p.split("#", 1)[0] for p in plans]
     if not launches:  # the body launched past the cached path (jit mode, a test's stand-in)
         return False
-    if len(launches) != len(plans) or not all(map(_admissible, plans, launches)):
+    params = list(map(_admitted_params, plans, launches)) if len(launches) == len(plans) else []
+    if not params or None in params:
         made = [launch_string(*la[:4]) for la in launches]
         for key in keys:
             _C.triton_refuse(key)
@@ -170,11 +173,10 @@ def _register(planned: str, launches) -> bool:
                       f"its Python launch (planned {planned}, launched {made}); that call shape "
                       "keeps the Python path", RuntimeWarning, stacklevel=3)
         return False
-    for key, la in zip(keys, launches):
-        fn, ck = la[0], la[4]
+    for key, la, par in zip(keys, launches, params):
+        ck = la[4]
         md = ck.metadata
-        _C.triton_register(key, int(ck.function), int(md.num_warps), int(md.shared),
-                           _params(fn, ck))
+        _C.triton_register(key, int(ck.function), int(md.num_warps), int(md.shared), par)
         _KEEP.append(ck)
     return True
 
