@@ -83,25 +83,6 @@ PYBIND11_MODULE(_C, m) {
           return to_python(tn::segment_mean_gather(x, ptr, perm, launch));
         },
         py::arg("x"), py::arg("ptr"), py::arg("perm") = py::none(), py::arg("launch") = true);
-  m.def("triton_segment_max_backward",
-        [](const at::Tensor& g, const at::Tensor& arg, int64_t num_rows, bool launch) {
-          return to_python(tn::segment_max_backward(g, arg, num_rows, launch));
-        },
-        py::arg("grad_out"), py::arg("arg"), py::arg("num_rows"), py::arg("launch") = true);
-  m.def("triton_segment_softmax_backward",
-        [](const at::Tensor& g, const at::Tensor& out, const at::Tensor& ptr, const OptT& perm,
-           bool log, bool launch) {
-          return to_python(tn::segment_softmax_backward(g, out, ptr, perm, log, launch));
-        },
-        py::arg("grad_out"), py::arg("out"), py::arg("ptr"), py::arg("perm") = py::none(),
-        py::arg("log") = false, py::arg("launch") = true);
-  m.def("triton_linear_segment_max_backward",
-        [](const at::Tensor& g, const at::Tensor& arg, const at::Tensor& x, const at::Tensor& w,
-           bool launch) {
-          return to_python(tn::linear_segment_max_backward(g, arg, x, w, launch));
-        },
-        py::arg("grad_out"), py::arg("arg"), py::arg("x"), py::arg("weight"),
-        py::arg("launch") = true);
   m.def("triton_segment_softmax",
         [](const at::Tensor& x, const at::Tensor& ptr, const OptT& perm, bool log, bool launch) {
           return to_python(tn::segment_softmax(x, ptr, perm, log, launch));

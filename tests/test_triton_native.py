@@ -50,13 +50,13 @@ def _inputs(E, C, S, perm, dtype, idx, seed, cin=None):
     return x, ptr, p
 
 
-def _python_launch(monkeypatch, module, body, args, launches=1):
-    """The launches the Python body makes, one per line, as the C++ plan writes them."""
+def _python_launch(monkeypatch, module, body, args):
+    """The one launch the Python body makes, as the C++ plan writes it."""
     log = []
     monkeypatch.setattr(module, "launcher", lambda fn: _Recorder(log, fn))
     body(*args)
-    assert len(log) == launches
-    return "\n".join(_native.launch_string(*la) for la in log)
+    assert len(log) == 1
+    return _native.launch_string(*log[0])
 
 
 def _cases():
@@ -122,32 +122,6 @@ def test_cpp_plan_of_linear_segment_max(monkeypatch, pushed, E, C, S, perm, dtyp
     b = torch.randn(C, dtype=dtype)
     want = _python_launch(monkeypatch, LSM, LSM._lsm_op.body, (x, w, b, ptr, p))
     assert _plan("linear_segment_max", x, ptr, p, weight=w, bias=b) == want
-
-
-@needs_native
-@pytest.mark.parametrize("E,C,S,perm,dtype,idx", list(_cases()))
-def test_cpp_plan_of_the_backward_ops(monkeypatch, pushed, E, C, S, perm, dtype, idx):
-    x, ptr, p = _inputs(E, C, S, perm, dtype, idx, seed=E + 3 * C)
-    g = torch.randn(S, C, dtype=dtype)
-    arg = torch.randint(-1, E, (S, C))
-    want = _python_launch(monkeypatch, SMX, SMX._segment_max_backward_op.body, (g, arg, E))
-    assert _native._C.triton_segment_max_backward(g, arg, E, False) == want
-    for log in (False, True):
-        want = _python_launch(monkeypatch, SSM, SSM._softmax_backward_op.body,
-                              (x, x.exp(), ptr, p, log))
-        assert _native._C.triton_segment_softmax_backward(x, x.exp(), ptr, p, log, False) == want
-
-
-@needs_native
-@pytest.mark.parametrize("E,C,S,perm,dtype,idx", list(_cases()))
-@pytest.mark.parametrize("cin", [1, 16, 40])
-def test_cpp_plan_of_linear_segment_max_backward(monkeypatch, E, C, S, perm, dtype, idx, cin):
-    g = torch.randn(S, C, dtype=dtype)
-    arg = torch.randint(-1, E, (S, C))
-    x = torch.randn(E, cin, dtype=dtype)
-    w = torch.randn(C, cin, dtype=dtype)
-    want = _python_launch(monkeypatch, LSM, LSM._lsm_backward_op.body, (g, arg, x, w), 4)
-    assert _native._C.triton_linear_segment_max_backward(g, arg, x, w, False) == want
 
 
 @needs_native
@@ -345,53 +319,3 @@ def test_cuda_defaults_follow_the_measured_figures(monkeypatch):
     # an explicit backend is always honoured
     with _lib.backend("compiled"):
         assert _lib.resolve("segment_max", cuda) == "compiled"
-
-
-@cuda
-@needs_native
-@pytest.mark.parametrize("name", ["segment_max", "segment_softmax", "log_softmax",
-                                  "linear_segment_max"])
-@pytest.mark.parametrize("E,C,S,perm,dtype,idx", list(_cases()))
-def test_cuda_native_backward_equals_python_path(monkeypatch, name, E, C, S, perm, dtype, idx):
-    """The backward ops' C++ host path (opt-in, _native.BACKWARD): gradients bit-identical to
-    the Python path's, the second call served from C++ alone."""
-    x, ptr, p = (t.cuda() if t is not None else None
-                 for t in _inputs(E, C, S, perm, dtype, idx, seed=E + 5 * S))
-    log = name == "log_softmax"
-    mod = {"segment_max": SMX, "linear_segment_max": LSM}.get(name, SSM)
-    launches = 1
-    if name == "linear_segment_max":
-        w = torch.randn(C, C, dtype=dtype, device="cuda")
-        b = torch.randn(C, dtype=dtype, device="cuda")
-        _, arg = LSM.linear_segment_max(x, w, b, ptr, p)
-        g = torch.randn(S, C, dtype=dtype, device="cuda")
-        launches = 4
-
-        def call():
-            return LSM.linear_segment_max_backward(g, arg, x, w)
-    elif name == "segment_max":
-        _, arg = SMX.segment_max(x, ptr, p)
-        g = torch.randn(S, C, dtype=dtype, device="cuda")
-
-        def call():
-            return SMX.segment_max_backward(g, arg, E)
-    else:
-        out = SSM.segment_softmax(x, ptr, p, log)
-        g = torch.randn(E, C, dtype=dtype, device="cuda")
-
-        def call():
-            return SSM.segment_softmax_backward(g, out, ptr, p, log)
-    _native.clear()
-    monkeypatch.setitem(_native.BACKWARD, 0, False)
-    want = call()
-    monkeypatch.setitem(_native.BACKWARD, 0, True)
-    first = call()
-    n = _native.registered()
-    monkeypatch.setattr(mod, "launcher", lambda fn: (_ for _ in ()).throw(
-        AssertionError("the Python path launched")))
-    second = call()
-    # the keys of the op's launches (linear's two sums may share one)
-    assert _native.registered() == n and 1 <= n <= launches, n
-    assert not _native.REFUSED, _native.REFUSED
-    for a, b_, c in zip(*(o if isinstance(o, tuple) else (o,) for o in (want, first, second))):
-        assert torch.equal(a, b_) and torch.equal(a, c)

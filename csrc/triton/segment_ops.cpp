@@ -9,9 +9,7 @@
 #include "triton/segment_ops.h"
 
 #include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
 
-#include <initializer_list>
 #include <map>
 #include <mutex>
 
@@ -46,12 +44,6 @@ int64_t pow2(int64_t n) {
 // _utils.block_c: the channel block, next power of two of c capped at cap
 int64_t block_c(int64_t c, int64_t cap) {
   return std::max<int64_t>(1, std::min(pow2(std::max<int64_t>(c, 1)), cap));
-}
-
-// _utils.block_rows: rows per tile so that BLOCK_R * BLOCK_C stays near budget
-int64_t block_rows(int64_t bc, int64_t budget, int64_t cap) {
-  const int64_t r = std::max<int64_t>(1, budget / std::max<int64_t>(bc, 1));
-  return std::max<int64_t>(1, std::min(pow2(r), cap));
 }
 
 // _utils.fits_int32: the product of the extents (each at least 1) below 2**31
@@ -105,38 +97,22 @@ bool plain_segments(const at::Tensor& x, const at::Tensor& ptr,
   return *E > 0 && x.size(1) > 0;
 }
 
-// plan only (launch false), or look the planned kernels up: kLaunched when every one is
-// registered (the caller allocates the outputs and launches), the plans on a miss (one per
-// line), kNotHandled where any was refused (the Python path serves it)
-Result finish(std::initializer_list<Launch*> launches, bool launch) {
+// plan only (launch false), or look the planned kernel up, and on a hit allocate the output
+// (options, shape) and the int64 arg output (s_arg >= 0), bind them to their slots and launch:
+// kLaunched with the outputs on a hit, the plan on a miss, kNotHandled for a refused key (the
+// Python path serves it)
+Result with_outputs(Launch& l, bool launch, at::IntArrayRef shape, const at::TensorOptions& opt,
+                    int s_out, int s_arg) {
   Result r;
-  bool missing = !launch;
-  if (launch) {
-    for (Launch* l : launches) {
-      const Launch::Found f = l->find();
-      if (f == Launch::Found::kRefused) return r;
-      missing = missing || f == Launch::Found::kMissing;
-    }
-  }
-  if (!missing) {
-    r.kind = Result::kLaunched;
+  const Launch::Found f = launch ? l.find() : Launch::Found::kMissing;
+  if (f == Launch::Found::kRefused) return r;
+  if (f == Launch::Found::kMissing) {
+    r.kind = Result::kMiss;
+    r.check = l.check();
     return r;
   }
-  r.kind = Result::kMiss;
-  for (Launch* l : launches) {
-    if (!r.check.empty()) r.check += '\n';
-    r.check += l->check();
-  }
-  return r;
-}
-
-// finish(), and on a hit: the output (options, shape) and the int64 arg output (s_arg >= 0)
-// allocated, bound to their slots and the kernel launched
-Result with_outputs(Launch& l, bool launch, at::IntArrayRef shape, const at::TensorOptions& opt,
-                    int s_out, int s_arg, bool zero = false) {
-  Result r = finish({&l}, launch);
-  if (r.kind != Result::kLaunched) return r;
-  at::Tensor out = zero ? at::zeros(shape, opt) : at::empty(shape, opt);
+  r.kind = Result::kLaunched;
+  at::Tensor out = at::empty(shape, opt);
   l.bind(s_out, out);
   r.outputs.push_back(out);
   if (s_arg >= 0) {
@@ -256,10 +232,9 @@ Result linear_segment_max(const at::Tensor& x, const at::Tensor& weight, const a
 
 namespace {
 
-// segment_mean_gather, segment_softmax and its backward: an x-shaped output after the
-// inputs (x; or grad_out and out), the same arguments otherwise
-Result rowwise(const std::string& config, const char* kernel,
-               std::initializer_list<const at::Tensor*> inputs, const at::Tensor& x,
+// segment_mean_gather and segment_softmax: an x-shaped output after x, the same arguments
+// otherwise
+Result rowwise(const std::string& config, const char* kernel, const at::Tensor& x,
                const at::Tensor& ptr, const std::optional<at::Tensor>& perm, const bool* log,
                bool launch) {
   int64_t S = 0, E = 0;
@@ -268,7 +243,7 @@ Result rowwise(const std::string& config, const char* kernel,
   const int64_t C = x.size(1);
   const Tile t = seg_tile(cfg, C, E, S, 1);
   Launch l(kernel, x.device().index());
-  for (const at::Tensor* in : inputs) l.tensor(*in);
+  l.tensor(x);
   index_args(l, ptr, perm);
   const int s_out = l.output(x.scalar_type());
   l.integer(S);
@@ -285,141 +260,15 @@ Result rowwise(const std::string& config, const char* kernel,
 
 }  // namespace
 
-Result segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg, int64_t num_rows,
-                            bool launch) {
-  if (!grad_out.defined() || !arg.defined() || (launch && !grad_out.is_cuda())) return {};
-  if (grad_out.dim() != 2 || !is_float(grad_out) || !grad_out.is_contiguous()) return {};
-  if (arg.scalar_type() != at::kLong || !arg.is_contiguous() || arg.sizes() != grad_out.sizes() ||
-      arg.device() != grad_out.device())
-    return {};
-  const int64_t S = grad_out.size(0), C = grad_out.size(1);
-  if (S == 0 || C == 0 || num_rows <= 0) return {};
-  const int64_t bc = block_c(C, 128);
-  const int64_t bs = block_rows(bc, 4096, 128);
-  Launch l("_segment_max_bwd", grad_out.device().index());
-  l.tensor(grad_out);
-  l.tensor(arg);
-  const int s_gx = l.output(grad_out.scalar_type());
-  l.integer(S);
-  l.integer(C);
-  l.integer(num_rows);
-  l.constant("BLOCK_S", bs);
-  l.constant("BLOCK_C", bc);
-  l.warps(4);
-  l.grid(cdiv(S, bs), cdiv(C, bc));
-  return with_outputs(l, launch, {num_rows, C}, grad_out.options(), s_gx, -1, /*zero=*/true);
-}
-
-Result segment_softmax_backward(const at::Tensor& grad_out, const at::Tensor& out,
-                                const at::Tensor& ptr, const std::optional<at::Tensor>& perm,
-                                bool log, bool launch) {
-  if (!grad_out.defined() || !out.defined() || grad_out.scalar_type() != out.scalar_type() ||
-      grad_out.sizes() != out.sizes() || !grad_out.is_contiguous() ||
-      grad_out.device() != out.device())
-    return {};
-  return rowwise(grouping("segment_softmax", perm, "bwd_"), "_softmax_bwd", {&grad_out, &out},
-                 out, ptr, perm, &log, launch);
-}
-
-Result linear_segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg,
-                                   const at::Tensor& x, const at::Tensor& weight, bool launch) {
-  if (!grad_out.defined() || !arg.defined() || !x.defined() || !weight.defined() ||
-      (launch && !grad_out.is_cuda()))
-    return {};
-  const at::Device dev = grad_out.device();
-  if (grad_out.dim() != 2 || !is_float(grad_out) || !grad_out.is_contiguous() || x.dim() != 2 ||
-      weight.dim() != 2 || x.scalar_type() != grad_out.scalar_type() ||
-      weight.scalar_type() != grad_out.scalar_type() || !x.is_contiguous() ||
-      !weight.is_contiguous() || x.device() != dev || weight.device() != dev ||
-      arg.scalar_type() != at::kLong || !arg.is_contiguous() || arg.sizes() != grad_out.sizes() ||
-      arg.device() != dev)
-    return {};
-  const int64_t S = grad_out.size(0), CMID = grad_out.size(1);
-  const int64_t E = x.size(0), CIN = x.size(1);
-  if (S == 0 || CMID == 0 || CIN == 0 || E == 0 || weight.size(0) != CMID ||
-      weight.size(1) != CIN)
-    return {};
-  const bool f64 = x.scalar_type() == at::kDouble;
-  const c10::ScalarType acc = f64 ? at::kDouble : at::kFloat;
-  const c10::DeviceIndex di = dev.index();
-  // grad_x: the whole Cmid in one block
-  const int64_t bcf = block_c(CMID, int64_t(1) << 30);
-  const int64_t bk = block_c(CIN, std::max<int64_t>(1, std::min<int64_t>(64, 4096 / bcf)));
-  Launch lx("_lsm_bwd_x", di);
-  lx.tensor(grad_out);
-  lx.tensor(arg);
-  lx.tensor(weight);
-  const int s_gx = lx.output(x.scalar_type());
-  lx.integer(E);
-  lx.integer(CIN);
-  lx.integer(CMID);
-  lx.flag("IS_F64", f64);
-  lx.constant("BLOCK_C", bcf);
-  lx.constant("BLOCK_K", bk);
-  lx.warps(4);
-  lx.grid(S, cdiv(CIN, bk));
-  // the weight and bias partials: nch chunks of segments, then summed in chunk order
-  int64_t nch = std::max<int64_t>(1, std::min<int64_t>(cdiv(S, 16), 256));
-  const int64_t chunk = cdiv(S, nch);
-  nch = cdiv(S, chunk);
-  const int64_t bc = block_c(CMID, 32);
-  const int64_t bk2 = block_c(CIN, 64);
-  Launch lw("_lsm_bwd_w_partial", di);
-  lw.tensor(grad_out);
-  lw.tensor(arg);
-  lw.tensor(x);
-  const int s_pw = lw.output(acc);
-  const int s_pb = lw.output(acc);
-  lw.integer(S);
-  lw.integer(E);
-  lw.integer(CIN);
-  lw.integer(CMID);
-  lw.integer(chunk);
-  lw.flag("IS_F64", f64);
-  lw.constant("BLOCK_C", bc);
-  lw.constant("BLOCK_K", bk2);
-  lw.warps(4);
-  lw.grid(nch, cdiv(CMID, bc), cdiv(CIN, bk2));
-  Launch sw("_sum_chunks", di), sb("_sum_chunks", di);
-  const int s_sw_in = sw.output(acc), s_sw_out = sw.output(weight.scalar_type());
-  const int s_sb_in = sb.output(acc), s_sb_out = sb.output(weight.scalar_type());
-  for (auto* l : {&sw, &sb}) {
-    l->integer(nch);
-    l->integer(l == &sw ? CMID * CIN : CMID);
-    l->constant("BLOCK", 256);
-    l->warps(4);
-    l->grid(cdiv(l == &sw ? CMID * CIN : CMID, 256));
-  }
-  Result r = finish({&lx, &lw, &sw, &sb}, launch);
-  if (r.kind != Result::kLaunched) return r;
-  const at::TensorOptions opt = x.options();
-  at::Tensor grad_x = at::zeros({E, CIN}, opt);
-  at::Tensor pw = at::empty({nch, CMID, CIN}, opt.dtype(acc));
-  at::Tensor pb = at::empty({nch, CMID}, opt.dtype(acc));
-  at::Tensor grad_w = at::empty({CMID, CIN}, weight.options());
-  at::Tensor grad_b = at::empty({CMID}, weight.options());
-  lx.bind(s_gx, grad_x);
-  lw.bind(s_pw, pw);
-  lw.bind(s_pb, pb);
-  sw.bind(s_sw_in, pw);
-  sw.bind(s_sw_out, grad_w);
-  sb.bind(s_sb_in, pb);
-  sb.bind(s_sb_out, grad_b);
-  for (Launch* l : {&lx, &lw, &sw, &sb}) l->launch();
-  r.outputs = {grad_x, grad_w, grad_b};
-  return r;
-}
-
 Result segment_mean_gather(const at::Tensor& x, const at::Tensor& ptr,
                            const std::optional<at::Tensor>& perm, bool launch) {
-  return rowwise(grouping("segment_mean_gather", perm), "_mean_gather_kernel", {&x}, x, ptr, perm,
-                 nullptr, launch);
+  return rowwise(grouping("segment_mean_gather", perm), "_mean_gather_kernel", x, ptr, perm, nullptr,
+                 launch);
 }
 
 Result segment_softmax(const at::Tensor& x, const at::Tensor& ptr,
                        const std::optional<at::Tensor>& perm, bool log, bool launch) {
-  return rowwise(grouping("segment_softmax", perm), "_softmax_fwd", {&x}, x, ptr, perm, &log,
-                 launch);
+  return rowwise(grouping("segment_softmax", perm), "_softmax_fwd", x, ptr, perm, &log, launch);
 }
 
 }  // namespace triton_native

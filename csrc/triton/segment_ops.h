@@ -51,16 +51,5 @@ Result segment_mean_gather(const at::Tensor& x, const at::Tensor& ptr,
 Result segment_softmax(const at::Tensor& x, const at::Tensor& ptr,
                        const std::optional<at::Tensor>& perm, bool log, bool launch);
 
-// the backward ops (csrc/triton: segment_max_backward's grad_x zero-filled as in Python)
-Result segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg, int64_t num_rows,
-                            bool launch);
-Result segment_softmax_backward(const at::Tensor& grad_out, const at::Tensor& out,
-                                const at::Tensor& ptr, const std::optional<at::Tensor>& perm,
-                                bool log, bool launch);
-// four launches (grad_x; the weight and bias partials per chunk of segments; their two sums in
-// a fixed order); on a miss, check holds the four planned launches, one per line
-Result linear_segment_max_backward(const at::Tensor& grad_out, const at::Tensor& arg,
-                                   const at::Tensor& x, const at::Tensor& weight, bool launch);
-
 }  // namespace triton_native
 }  // namespace eswn_ops

@@ -23,9 +23,8 @@ How. ``NativeOp(...)(body, args)`` is what the eager path of those ops calls:
 * the C++ plan reads the ops' CONFIG entries as they were pushed to it; a changed entry (a tuner
   trying settings) is pushed again before the next call (compared on every call).
 
-The backward ops (segment_max_backward, segment_softmax_backward, linear_segment_max_backward,
-whose four launches are planned, compared and registered together) have the same path, opt-in
-(``BACKWARD``, ESWN_TRITON_NATIVE_BACKWARD=1) until it has run on a card.
+The backward ops keep the Python path: a C++ path for them (opt-in) failed its bit-identity
+tests on the card on 2026-12-24 and was taken out (benchmarks/NOTES.md).
 
 The native path is skipped (the Python body runs) when the launch mode is not "native"
 (``set_launch_mode``, ESWN_TRITON_LAUNCH), when Triton's launch hooks are set (profilers that
@@ -35,7 +34,6 @@ eswn_ops._C was built without this path.
 from __future__ import annotations
 
 import inspect
-import os
 import warnings
 from typing import Callable, Optional
 
@@ -59,9 +57,6 @@ def _load():
 
 
 _C = _load()
-# the backward ops' C++ host path: off until it has run on a card; ESWN_TRITON_NATIVE_BACKWARD=1
-# at import, or BACKWARD[0] = True, turns it on
-BACKWARD = [os.environ.get("ESWN_TRITON_NATIVE_BACKWARD", "0") == "1"]
 _KEEP: list = []  # the CompiledKernels whose CUfunctions are registered: kept alive
 REFUSED: list = []  # (planned, Python launch) per refused key: what differed
 
@@ -183,16 +178,13 @@ def _register(planned: str, launches) -> bool:
 
 class NativeOp:
     """The eager entry of one op (module doc): ``op(body, args)``. ``groups``: the op module's
-    CONFIG entries its C++ plan reads (pushed as "<name>/<group>"); ``opt_in``: served only
-    while ``BACKWARD[0]`` is on (the backward ops, until they have run on a card)."""
+    CONFIG entries its C++ plan reads (pushed as "<name>/<group>")."""
 
-    def __init__(self, name: str, native: Callable, config: Optional[dict],
-                 groups=("src", "perm"), opt_in: bool = False):
+    def __init__(self, name: str, native: Callable, config: dict, groups=("src", "perm")):
         self.name = name
         self.native = native
         self.config = config
         self.groups = tuple(groups)
-        self.opt_in = opt_in
         self.pushed: dict = {}
 
     def _sync(self) -> bool:
@@ -215,7 +207,7 @@ class NativeOp:
         return True
 
     def __call__(self, body: Callable, args: tuple):
-        if (_launch._MODE[0] != "native" or U.FORCE_INT64 or (self.opt_in and not BACKWARD[0])
+        if (_launch._MODE[0] != "native" or U.FORCE_INT64
                 or _launch.active_hook(knobs.runtime.launch_enter_hook) is not None
                 or not self._sync()):
             return body(*args)
@@ -233,14 +225,14 @@ class NativeOp:
         return out
 
 
-def native_op(name: str, attr: str, config: Optional[dict], groups=("src", "perm"),
-              opt_in: bool = False) -> Optional[NativeOp]:
+def native_op(name: str, attr: str, config: dict,
+              groups=("src", "perm")) -> Optional[NativeOp]:
     """The NativeOp of op ``name`` (its C++ function ``_C.<attr>``), or None without the build
     (or with a build that lacks that function)."""
     fn = getattr(_C, attr, None) if _C is not None else None
     if fn is None:
         return None
-    return NativeOp(name, fn, config, groups, opt_in)
+    return NativeOp(name, fn, config, groups)
 
 
 def registered() -> int:

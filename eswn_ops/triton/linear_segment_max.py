@@ -291,15 +291,8 @@ def linear_segment_max(x: Tensor, weight: Tensor, bias: Tensor, ptr: Tensor,
     return torch.ops.eswn_ops.triton_linear_segment_max(x, weight, bias, ptr, perm)
 
 
-# the backward's C++ host path: opt-in until it has run on a card (_native.BACKWARD)
-_NATIVE_BWD = native_op("linear_segment_max_backward", "triton_linear_segment_max_backward",
-                        None, groups=(), opt_in=True)
-
-
 def linear_segment_max_backward(grad_out: Tensor, arg: Tensor, x: Tensor,
                                 weight: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     if eager_ok(grad_out, arg, x, weight):
-        if _NATIVE_BWD is not None:
-            return _NATIVE_BWD(_lsm_backward_op.body, (grad_out, arg, x, weight))
         return _lsm_backward_op.body(grad_out, arg, x, weight)
     return torch.ops.eswn_ops.triton_linear_segment_max_backward(grad_out, arg, x, weight)

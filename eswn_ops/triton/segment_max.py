@@ -153,14 +153,7 @@ def segment_max(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None) -> Tuple[
     return torch.ops.eswn_ops.triton_segment_max(x, ptr, perm)
 
 
-# the backward's C++ host path: opt-in until it has run on a card (_native.BACKWARD)
-_NATIVE_BWD = native_op("segment_max_backward", "triton_segment_max_backward", None, groups=(),
-                        opt_in=True)
-
-
 def segment_max_backward(grad_out: Tensor, arg: Tensor, num_rows: int) -> Tensor:
     if eager_ok(grad_out, arg):
-        if _NATIVE_BWD is not None:
-            return _NATIVE_BWD(_segment_max_backward_op.body, (grad_out, arg, num_rows))
         return _segment_max_backward_op.body(grad_out, arg, num_rows)
     return torch.ops.eswn_ops.triton_segment_max_backward(grad_out, arg, num_rows)

@@ -215,15 +215,8 @@ def segment_softmax(x: Tensor, ptr: Tensor, perm: Optional[Tensor] = None, log: 
     return torch.ops.eswn_ops.triton_segment_softmax(x, ptr, perm, log)
 
 
-# the backward's C++ host path: opt-in until it has run on a card (_native.BACKWARD)
-_NATIVE_BWD = native_op("segment_softmax", "triton_segment_softmax_backward", CONFIG,
-                        groups=("bwd_src", "bwd_perm"), opt_in=True)
-
-
 def segment_softmax_backward(grad_out: Tensor, out: Tensor, ptr: Tensor,
                              perm: Optional[Tensor] = None, log: bool = False) -> Tensor:
     if eager_ok(grad_out, out, ptr, perm):
-        if _NATIVE_BWD is not None:
-            return _NATIVE_BWD(_softmax_backward_op.body, (grad_out, out, ptr, perm, log))
         return _softmax_backward_op.body(grad_out, out, ptr, perm, log)
     return torch.ops.eswn_ops.triton_segment_softmax_backward(grad_out, out, ptr, perm, log)
