@@ -10,6 +10,28 @@ import time
 import torch
 
 
+def require_backends(backends, allow_missing: bool = False) -> list:
+    """The GPU backends of ``backends`` ("compiled", "triton") that this install has. A missing
+    one stops the benchmark (SystemExit naming it) unless ``allow_missing``: a comparison that
+    silently drops a column is what a run on a machine without the build gave on 2026-12-24
+    (the Triton ops against the torch composition only)."""
+    import eswn_ops
+
+    have = {"compiled": eswn_ops.compiled_has_cuda(), "triton": eswn_ops.triton_available()}
+    unknown = [b for b in backends if b not in have]
+    if unknown:
+        raise SystemExit(f"--backends: unknown backend(s) {unknown}; known: {sorted(have)}")
+    missing = [b for b in backends if not have[b]]
+    if missing and not allow_missing:
+        why = {"compiled": "eswn_ops._C without CUDA kernels (build with FORCE_CUDA=1 "
+                           "python setup.py build_ext --inplace)",
+               "triton": "Triton not importable"}
+        raise SystemExit("--backends: not available here: " +
+                         "; ".join(f"{b} ({why[b]})" for b in missing) +
+                         " (pass --allow-missing to run the others)")
+    return [b for b in backends if have[b]]
+
+
 def cuda_time(fn, warmup=3, repeats=20):
     """Median milliseconds of fn() measured with CUDA events (after warm-up)."""
     for _ in range(warmup):

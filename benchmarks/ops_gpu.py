@@ -15,7 +15,8 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
-from benchmarks._timing import copy_bandwidth, cuda_time, meta  # noqa: E402
+from benchmarks._timing import (copy_bandwidth, cuda_time, meta,  # noqa: E402
+                                require_backends)
 from benchmarks.ops_cpu import (torch_linear_segment_max, torch_mean_gather,  # noqa: E402
                                 torch_segment_max, torch_softmax)
 
@@ -51,15 +52,15 @@ def main(argv=None):
     p.add_argument("--channels", type=int, default=16)
     p.add_argument("--deg", type=int, default=32)
     p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
+    p.add_argument("--allow-missing", action="store_true",
+                   help="run without a --backends entry this install lacks (else an error)")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
     args = p.parse_args(argv)
     dev = torch.device("cuda")
     bw = copy_bandwidth()
     C = args.channels
     rows = []
-    backends = [b for b in args.backends
-                if (b == "compiled" and eswn_ops.compiled_has_cuda()) or
-                (b == "triton" and eswn_ops.triton_available())]
+    backends = require_backends(args.backends, args.allow_missing)
     for E in args.sizes:
         src, dst, row_ptr, col_perm, col_ptr, na = graph(E, args.deg, dev)
         S = na

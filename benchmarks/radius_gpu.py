@@ -23,7 +23,8 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
-from benchmarks._timing import cuda_time, kernel_times, meta, peak_extra  # noqa: E402
+from benchmarks._timing import (cuda_time, kernel_times, meta, peak_extra,  # noqa: E402
+                                require_backends)
 
 
 def cdist_threshold(xa, xb, B, N, M, r):
@@ -55,6 +56,8 @@ def main(argv=None):
     p.add_argument("--dim", type=int, default=240)
     p.add_argument("--k", type=int, default=32, help="target neighbours per A-node")
     p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
+    p.add_argument("--allow-missing", action="store_true",
+                   help="run without a --backends entry this install lacks (else an error)")
     p.add_argument("--profile", action="store_true", help="GPU time per kernel of each variant")
     p.add_argument("--triton-tiles", nargs="*", default=[],
                    help="extra Triton variants of the flat count pass, each "
@@ -92,10 +95,10 @@ def main(argv=None):
                      edges=ref[0].numel(), out_bytes=out_bytes))
     runs = {rows[0]["variant"]: (None, baseline)}  # variant -> (backend, function), --profile
     variants = []  # (label, backend, Triton CONFIG changes)
-    for be in args.backends:
-        if be == "compiled" and eswn_ops.compiled_has_cuda():
+    for be in require_backends(args.backends, args.allow_missing):
+        if be == "compiled":
             variants.append((be, be, {}))
-        if be == "triton" and eswn_ops.triton_available():
+        if be == "triton":
             variants.append((be, be, {}))
             # the default before 2026-12-24: the count pass tile by tile, 128 x 128 at 8 warps
             # (the default now: one (tile, K chunk) loop at 64 x 64, 4 warps)

@@ -18,7 +18,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
-from benchmarks._timing import cuda_time, meta, peak_extra  # noqa: E402
+from benchmarks._timing import cuda_time, meta, peak_extra, require_backends  # noqa: E402
 from eswn_ops.nn import ESWN  # noqa: E402
 
 
@@ -90,6 +90,8 @@ def main(argv=None):
     p.add_argument("--in-channels", type=int, default=64)
     p.add_argument("--k", type=int, default=32)
     p.add_argument("--backends", nargs="+", default=["compiled", "triton"])
+    p.add_argument("--allow-missing", action="store_true",
+                   help="run without a --backends entry this install lacks (else an error)")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--profile", action="store_true", help="print a torch.profiler table")
     p.add_argument("--no-graphs", action="store_true", help="skip the CUDA-graph variant")
@@ -101,10 +103,8 @@ def main(argv=None):
     fa.requires_grad_(True)
     fb.requires_grad_(True)
     variants = []
-    for be in args.backends:
-        if (be == "compiled" and eswn_ops.compiled_has_cuda()) or (
-                be == "triton" and eswn_ops.triton_available()):
-            variants.append((f"eswn[{be}]", be, dict()))
+    for be in require_backends(args.backends, args.allow_missing):
+        variants.append((f"eswn[{be}]", be, dict()))
     if eswn_ops.triton_available() and not args.no_graphs:
         # the default backends (fused Triton layer + the per-op defaults), weaving layers
         # replayed from CUDA graphs (eswn_ops.nn.graphs)

@@ -22,7 +22,10 @@ status=0
 # the segment-op v2 kernels run only where this tree has them (ESWN_SEG_VARIANT in the host code)
 if grep -q ESWN_SEG_VARIANT csrc/cuda/segment_ops.cu; then HAS_SEG_V2=true; else HAS_SEG_V2=false; fi
 
-if has build; then
+# every step needs the extension built for this card, so the build runs whatever the steps
+# (a no-op where it is built): a call may land on a fresh machine even right after `status`
+# said warm, and on 2026-12-24 one that left the build out benchmarked without the CUDA ops
+if true; then
   say build
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>&1 | tee -a "$LOG"
   python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" 2>&1 | tee -a "$LOG"
@@ -72,12 +75,19 @@ run_pytest() {
   say "pytest (the CUDA tests: cuda-compiled / cuda-triton backends, Triton on the card, fused layer, fuzzer, compile)"
   # CPU-only tests (DDP over gloo, the quality study, the CPU backend matrix) run in CI; -v names
   # every result as it lands, so a run cut by its time limit still says what failed
-  GPU_TESTS="tests/test_ops.py tests/test_validation.py tests/test_triton.py tests/test_weave_fused.py
-    tests/test_determinism.py tests/test_fuzz.py tests/test_inputs_unmodified.py tests/test_compile.py
-    tests/test_nn.py tests/test_edge_set.py tests/test_graphs.py tests/test_triton_radius_screen.py
-    tests/test_triton_launch.py tests/test_triton_native.py"
+  # the slow files first (torch.compile, CUDA graphs, the fuzzer: minutes each on CUDA), and
+  # idle workers take queued tests from busy ones (--dist worksteal, pytest-xdist >= 3.2): with
+  # the default load scheduling, tests queued behind the compile tests never started before the
+  # time limit (2026-12-24: the 8 CUDA-graph tests, twice)
+  GPU_TESTS="tests/test_compile.py tests/test_graphs.py tests/test_fuzz.py tests/test_triton.py
+    tests/test_weave_fused.py tests/test_ops.py tests/test_validation.py tests/test_determinism.py
+    tests/test_inputs_unmodified.py tests/test_nn.py tests/test_edge_set.py
+    tests/test_triton_radius_screen.py tests/test_triton_launch.py tests/test_triton_native.py"
+  local dist=()
+  python -c "import sys, xdist; sys.exit(tuple(map(int, xdist.__version__.split('.')[:2])) < (3, 2))" \
+    2>/dev/null && dist=(--dist worksteal)
   if [ -n "${PYTEST_ARGS:-}" ]; then read -r -a args <<< "$PYTEST_ARGS"
-  else args=(-n ${PYTEST_WORKERS:-12} -k "cuda or test_triton or test_weave_fused"
+  else args=(-n ${PYTEST_WORKERS:-12} "${dist[@]}" -k "cuda or test_triton or test_weave_fused"
              ${PYTEST_FILES:-$GPU_TESTS}); fi
   timeout ${PYTEST_TIMEOUT:-420} python -m pytest -v -p no:cacheprovider --tb=short -rfE \
     "${args[@]}" > "$OUT/pytest.log" 2>&1; rc=$?
