@@ -49,6 +49,29 @@ def cuda_time(fn, warmup=3, repeats=20):
     return statistics.median(ts)
 
 
+def gpu_busy_time(fn, warmup=3, repeats=20, lead_cycles=2_000_000):
+    """Median milliseconds of fn()'s GPU work with its host time hidden. ``cuda_time`` times
+    one call from an idle GPU, so the host's work before the first kernel starts (20-40 us for
+    these ops, benchmarks/RESULTS.md "Ninth series") is in it even where the kernel takes
+    0.2 ms. Here a GPU sleep of ``lead_cycles`` (~1 ms) is queued before the start event. The
+    host enqueues fn's kernels while the GPU sleeps, and the events bracket the kernels and
+    any gaps between them. This is the time that an achieved bandwidth divides by."""
+    for _ in range(warmup):
+        fn()
+    torch.cuda.synchronize()
+    ts = []
+    for _ in range(repeats):
+        a = torch.cuda.Event(enable_timing=True)
+        b = torch.cuda.Event(enable_timing=True)
+        torch.cuda._sleep(lead_cycles)
+        a.record()
+        fn()
+        b.record()
+        b.synchronize()
+        ts.append(a.elapsed_time(b))
+    return statistics.median(ts)
+
+
 def host_us(fn, n=300, warmup=20, sync=None):
     """Host microseconds per call of fn over n calls in a loop (after warm-up calls), with one
     synchronisation before the loop and one after it: where the GPU keeps up, the host time of

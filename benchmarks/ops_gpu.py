@@ -1,6 +1,10 @@
 """Per-op GPU benchmark: compiled CUDA vs Triton vs the torch composition, with achieved
 bandwidth against a measured device copy (bytes = inputs read once + outputs written once).
 
+Two times per backend: ``ms``, one call from an idle GPU (what a caller waits, host time
+included); ``gpu ms``, the same call with its host time hidden behind a GPU sleep
+(``_timing.gpu_busy_time``), from which the achieved bandwidth (%copy) is computed.
+
     python benchmarks/ops_gpu.py [--sizes 262144 4194304] [--channels 16] [--out DIR]
 """
 from __future__ import annotations
@@ -15,7 +19,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import eswn_ops  # noqa: E402
-from benchmarks._timing import (copy_bandwidth, cuda_time, meta,  # noqa: E402
+from benchmarks._timing import (copy_bandwidth, cuda_time, gpu_busy_time, meta,  # noqa: E402
                                 require_backends)
 from benchmarks.ops_cpu import (torch_linear_segment_max, torch_mean_gather,  # noqa: E402
                                 torch_segment_max, torch_softmax)
@@ -94,20 +98,26 @@ def main(argv=None):
                 for be in backends:
                     with eswn_ops.backend(be):
                         ms = cuda_time(ours)
+                        gpu_ms = gpu_busy_time(ours)
                     row[f"{be}_ms"] = ms
                     row[f"{be}_GBps"] = nbytes / (ms * 1e-3) / 1e9
                     row[f"{be}_frac_copy"] = row[f"{be}_GBps"] / bw
+                    # the kernels' own time (host hidden): the achieved bandwidth
+                    row[f"{be}_gpu_ms"] = gpu_ms
+                    row[f"{be}_gpu_frac_copy"] = nbytes / (gpu_ms * 1e-3) / 1e9 / bw
             row["torch_ms"] = cuda_time(theirs)
             rows.append(row)
             print(json.dumps(row), flush=True)
     m = dict(meta(), copy_GBps=bw)
     print(f"\nGPU ops ({m['card']}, torch {m['torch']}, {m['date']}, commit {m['commit']}); "
           f"measured copy {bw:.0f} GB/s")
-    hdr = f"{'op':<30} {'E':>8} " + " ".join(f"{b + ' ms':>12} {'%copy':>6}" for b in backends)
+    # ms: one call from an idle GPU; gpu ms and %copy: the kernels with the host time hidden
+    hdr = f"{'op':<30} {'E':>8} " + " ".join(
+        f"{b + ' ms':>12} {b + ' gpu ms':>14} {'%copy':>6}" for b in backends)
     print(hdr + f" {'torch ms':>9}")
     for r in rows:
-        cells = " ".join(f"{r[b + '_ms']:>12.4f} {100 * r[b + '_frac_copy']:>5.0f}%"
-                         for b in backends)
+        cells = " ".join(f"{r[b + '_ms']:>12.4f} {r[b + '_gpu_ms']:>14.4f} "
+                         f"{100 * r[b + '_gpu_frac_copy']:>5.0f}%" for b in backends)
         print(f"{r['op']:<30} {r['E']:>8} {cells} {r['torch_ms']:>9.4f}")
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "ops_gpu.json"), "w") as fh:
