@@ -90,3 +90,21 @@ def test_host_path_cpu_runs_and_hits_the_launch_cache():
     assert all(float(us) > 0 and misses == "1" for _, us, misses in ops), r.stdout
     # a layer compiles each of its ~10 launches once, then hits (200 warm-up calls)
     assert all(float(row[-2]) > 0 and 1 <= int(row[-1]) <= 12 for row in layers), r.stdout
+
+
+def test_benchmarks_refuse_a_missing_backend(monkeypatch):
+    # a GPU benchmark asked for a backend this install lacks stops with a message naming it,
+    # instead of dropping that column (a call on a machine without the build did, 2026-12-24)
+    sys.path.insert(0, ROOT)
+    import eswn_ops
+    from benchmarks._timing import require_backends
+
+    monkeypatch.setattr(eswn_ops, "compiled_has_cuda", lambda: False)
+    monkeypatch.setattr(eswn_ops, "triton_available", lambda: True)
+    with pytest.raises(SystemExit, match="not available here: compiled"):
+        require_backends(["compiled", "triton"])
+    assert require_backends(["compiled", "triton"], allow_missing=True) == ["triton"]
+    with pytest.raises(SystemExit, match="unknown backend"):
+        require_backends(["cuda"])
+    monkeypatch.setattr(eswn_ops, "compiled_has_cuda", lambda: True)
+    assert require_backends(["triton", "compiled"]) == ["triton", "compiled"]
