@@ -32,8 +32,10 @@ def require_backends(backends, allow_missing: bool = False) -> list:
     return [b for b in backends if have[b]]
 
 
-def cuda_time(fn, warmup=3, repeats=20):
-    """Median milliseconds of fn() measured with CUDA events (after warm-up)."""
+def cuda_time(fn, warmup=3, repeats=20, lead_cycles=0):
+    """Median milliseconds of fn() measured with CUDA events (after warm-up). With
+    ``lead_cycles`` > 0, a GPU sleep of that many cycles is queued before each start event
+    (``gpu_busy_time``)."""
     for _ in range(warmup):
         fn()
     torch.cuda.synchronize()
@@ -41,6 +43,8 @@ def cuda_time(fn, warmup=3, repeats=20):
     for _ in range(repeats):
         a = torch.cuda.Event(enable_timing=True)
         b = torch.cuda.Event(enable_timing=True)
+        if lead_cycles:
+            torch.cuda._sleep(lead_cycles)
         a.record()
         fn()
         b.record()
@@ -56,20 +60,7 @@ def gpu_busy_time(fn, warmup=3, repeats=20, lead_cycles=2_000_000):
     0.2 ms. Here a GPU sleep of ``lead_cycles`` (~1 ms) is queued before the start event. The
     host enqueues fn's kernels while the GPU sleeps, and the events bracket the kernels and
     any gaps between them. This is the time that an achieved bandwidth divides by."""
-    for _ in range(warmup):
-        fn()
-    torch.cuda.synchronize()
-    ts = []
-    for _ in range(repeats):
-        a = torch.cuda.Event(enable_timing=True)
-        b = torch.cuda.Event(enable_timing=True)
-        torch.cuda._sleep(lead_cycles)
-        a.record()
-        fn()
-        b.record()
-        b.synchronize()
-        ts.append(a.elapsed_time(b))
-    return statistics.median(ts)
+    return cuda_time(fn, warmup, repeats, lead_cycles)
 
 
 def host_us(fn, n=300, warmup=20, sync=None):

@@ -25,16 +25,14 @@ if grep -q ESWN_SEG_VARIANT csrc/cuda/segment_ops.cu; then HAS_SEG_V2=true; else
 # every step needs the extension built for this card, so the build runs whatever the steps
 # (a no-op where it is built): a call may land on a fresh machine even right after `status`
 # said warm, and on 2026-12-24 one that left the build out benchmarked without the CUDA ops
-if true; then
-  say build
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>&1 | tee -a "$LOG"
-  python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" 2>&1 | tee -a "$LOG"
-  if ! python -c "import eswn_ops, sys; sys.exit(0 if eswn_ops.compiled_has_cuda() else 1)" 2>/dev/null; then
-    FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=${MAX_JOBS:-16} \
-      python setup.py -q build_ext --inplace >> "$LOG" 2>&1 || { say BUILD FAILED; tail -60 "$LOG"; exit 1; }
-  fi
-  python -c "import eswn_ops; print('compiled CUDA kernels:', eswn_ops.compiled_has_cuda(), 'triton:', eswn_ops.triton_available())" 2>&1 | tee -a "$LOG"
+say build
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>&1 | tee -a "$LOG"
+python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" 2>&1 | tee -a "$LOG"
+if ! python -c "import eswn_ops, sys; sys.exit(0 if eswn_ops.compiled_has_cuda() else 1)" 2>/dev/null; then
+  FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=${MAX_JOBS:-16} \
+    python setup.py -q build_ext --inplace >> "$LOG" 2>&1 || { say BUILD FAILED; tail -60 "$LOG"; exit 1; }
 fi
+python -c "import eswn_ops; print('compiled CUDA kernels:', eswn_ops.compiled_has_cuda(), 'triton:', eswn_ops.triton_available())" 2>&1 | tee -a "$LOG"
 
 run_selfchecks() {
   say "cuda selfcheck"

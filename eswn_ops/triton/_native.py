@@ -150,29 +150,25 @@ def _admitted_params(plan: str, launch) -> Optional[str]:
 
 
 def _register(planned: str, launches) -> bool:
-    """Register the captured launches' kernels under the planned keys (one planned launch per
-    line, in order) if every launch is its planned one (``_admitted_params``); refuse the keys
-    otherwise. Nothing captured (the launches bypassed the cached path): neither."""
-    plans = planned.split("\n")
-    keys = [p.split("#", 1)[0] for p in plans]
+    """Register the captured launch's kernel under the planned key if the body made exactly
+    one launch and it is the planned one (``_admitted_params``); refuse the key otherwise.
+    Nothing captured (the launch bypassed the cached path): neither."""
+    key = planned.split("#", 1)[0]
     if not launches:  # the body launched past the cached path (jit mode, a test's stand-in)
         return False
-    params = list(map(_admitted_params, plans, launches)) if len(launches) == len(plans) else []
-    if not params or None in params:
+    par = _admitted_params(planned, launches[0]) if len(launches) == 1 else None
+    if par is None:
         made = [launch_string(*la[:4]) for la in launches]
-        for key in keys:
-            _C.triton_refuse(key)
+        _C.triton_refuse(key)
         REFUSED.append((planned, "\n".join(str(m) for m in made)))
-        warnings.warn(f"eswn_ops: the C++ host path of Triton kernel(s) "
-                      f"{', '.join(sorted({k.split('|')[0] for k in keys}))} does not reproduce "
-                      f"its Python launch (planned {planned}, launched {made}); that call shape "
-                      "keeps the Python path", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"eswn_ops: the C++ host path of Triton kernel {key.split('|')[0]} does "
+                      f"not reproduce its Python launch (planned {planned}, launched {made}); "
+                      "that call shape keeps the Python path", RuntimeWarning, stacklevel=3)
         return False
-    for key, la, par in zip(keys, launches, params):
-        ck = la[4]
-        md = ck.metadata
-        _C.triton_register(key, int(ck.function), int(md.num_warps), int(md.shared), par)
-        _KEEP.append(ck)
+    ck = launches[0][4]
+    md = ck.metadata
+    _C.triton_register(key, int(ck.function), int(md.num_warps), int(md.shared), par)
+    _KEEP.append(ck)
     return True
 
 
