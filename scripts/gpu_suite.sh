@@ -195,6 +195,12 @@ if has bench && part train; then
     ESWN_FUSED_DOT=ieee timeout 200 python benchmarks/train_step.py --backends triton \
       --out "$J/dot_ieee" 2>&1 | grep -v "^{" | tee -a "$LOG"
   fi
+  if grep -q b2_stack eswn_ops/triton/weave.py; then  # seg_b2's stacked products (opt-in)
+    say "bench: training step, seg_b2 stacked products (ESWN_FUSED_CONFIG b2_stack=1)"
+    mkdir -p "$J/b2_stack"
+    ESWN_FUSED_CONFIG='{"b2_stack": 1}' timeout 200 python benchmarks/train_step.py \
+      --backends triton --profile --out "$J/b2_stack" 2>&1 | grep -v "^{" | tee -a "$LOG"
+  fi
 fi
 if has bench && part radius; then
   say "bench: radius"

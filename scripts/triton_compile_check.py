@@ -8,7 +8,8 @@ a layout it cannot convert, an unsupported op) would surface only on the card. T
 runs eswn_ops/triton/weave.py's layer (forward and backward; modes first / mean / transpose;
 fp32 and fp64; training, and inference forward) on small CPU tensors with every kernel of
 _weave_kernels.py replaced by a recorder, so that what it compiles is each launch as weave.py
-makes it: the same constexprs, argument types and num_warps, at the shipped settings with the
+makes it: the same constexprs, argument types, num_warps and Triton's own argument
+specialisation (divisibility by 16, ints equal to 1; Launch), at the shipped settings with the
 given nodes per step (every CONFIG *_nodes key) and BR, at the channel widths of the training
 step (split 16, 16 channels). Each distinct launch is lowered through Triton's CUDA backend
 down to a cubin (Triton's own ptxas) for a GPUTarget of compute capability 9.0. --regs also
@@ -33,7 +34,8 @@ if os.environ.get("TRITON_INTERPRET", "0") == "1":
 import torch  # noqa: E402
 import triton  # noqa: E402
 from triton.backends.compiler import GPUTarget  # noqa: E402
-from triton.compiler import ASTSource  # noqa: E402
+from triton.compiler import ASTSource, make_backend  # noqa: E402
+from triton.runtime.jit import create_function_from_signature  # noqa: E402
 
 from eswn_ops.edge_set import EdgeSet  # noqa: E402
 from eswn_ops.nn.eswn import WeaveLayer  # noqa: E402
@@ -41,46 +43,41 @@ from eswn_ops.triton import _weave_kernels as K  # noqa: E402
 from eswn_ops.triton import weave  # noqa: E402
 
 TARGET = GPUTarget("cuda", 90, 32)
+BACKEND = make_backend(TARGET)
 LAUNCH_OPTIONS = ("num_warps", "num_stages", "num_ctas")
-PTR_TYPES = {torch.float32: "*fp32", torch.float64: "*fp64", torch.int64: "*i64",
-             torch.int32: "*i32"}
 # the training step's widths (benchmarks/train_step.py): split D = 16, C = 16 channels
 D, C = 16, 16
 
 
 class Launch:
-    """One launch as weave.py made it: the kernel, its Triton signature, constexprs, options."""
+    """One launch as weave.py made it: the kernel, and the signature, constexprs, attributes and
+    options that Triton's launcher derives from its arguments."""
 
     def __init__(self, fn, args, kwargs, phase):
         self.fn, self.phase = fn, phase
-        self.options = {k: kwargs.pop(k) for k in LAUNCH_OPTIONS if k in kwargs}
-        values = dict(zip(fn.arg_names, args), **kwargs)
-        self.constexprs, self.signature = {}, {}
-        for p in fn.params:
-            v = values[p.name] if p.name in values or not p.has_default else p.default
-            if p.is_constexpr:
-                self.constexprs[p.name] = v
-                self.signature[p.name] = "constexpr"
-            elif isinstance(v, torch.Tensor):
-                self.signature[p.name] = PTR_TYPES[v.dtype]
-            elif isinstance(v, bool):
-                self.signature[p.name] = "i1"
-            elif isinstance(v, int):
-                self.signature[p.name] = "i32" if -2 ** 31 <= v < 2 ** 31 else "i64"
-            elif isinstance(v, float):
-                self.signature[p.name] = "fp32"
-            else:
-                raise TypeError(f"{fn.__name__}: argument {p.name} of type {type(v).__name__}")
+        # Triton's own binder and argument packing, as JITFunction.run applies them to a real
+        # launch: an int equal to 1 becomes a constexpr, and ints divisible by 16 and 16-byte
+        # aligned pointers get tt.divisibility = 16, which lets the compiler vectorise the
+        # loads (a compile without them is not what runs: seg_b2's spills at its shipped
+        # setting were 4,448 B a thread unspecialised against 3,620 B specialised)
+        binder = create_function_from_signature(fn.signature, fn.params, BACKEND)
+        bound, spec, opts = binder(*args, **kwargs)
+        options, self.signature, constexprs, self.attrs = fn._pack_args(BACKEND, kwargs, bound,
+                                                                         spec, opts)
+        self.constexprs = {fn.arg_names[k[0]]: v for k, v in constexprs.items()}
+        self.options = {k: getattr(options, k) for k in LAUNCH_OPTIONS}
 
     def key(self):
-        return (self.fn.__name__, tuple(self.signature.items()),
-                tuple(self.constexprs.items()), tuple(self.options.items()))
+        return (self.fn.__name__, tuple(self.signature.items()), tuple(self.constexprs.items()),
+                tuple(sorted((k, str(v)) for k, v in self.attrs.items())),
+                tuple(self.options.items()))
 
     def describe(self):
         c = self.constexprs
         f64 = "fp64" if "*fp64" in self.signature.values() else "fp32"
-        return (f"{self.fn.__name__} mode={c.get('MODE')} {f64} G={c.get('G', 1)} "
-                f"BR={c.get('BR', '-')} warps={self.options.get('num_warps', 4)} {self.phase}")
+        stack = " stacked" if c.get("STACK") else ""
+        return (f"{self.fn.__name__}{stack} mode={c.get('MODE')} {f64} G={c.get('G', 1)} "
+                f"BR={c.get('BR', '-')} warps={self.options['num_warps']} {self.phase}")
 
 
 def launchable() -> dict:
@@ -123,9 +120,12 @@ def recording(launches: list, phase: list):
 
 def record_layers(dtype, phase: list, launches: list):
     """Run the fused layer in each mode, training (forward + backward) then inference."""
-    n = 48  # 48 A- and 48 B-nodes, 4 edges per node (the values are never read)
-    src = torch.arange(n).repeat_interleave(4)
-    dst = (src + torch.tensor([0, 5, 17, 30]).repeat(n)) % n
+    # 48 A- and 48 B-nodes, 4 edges per node but the last's 3 (the values are never read):
+    # E = 191, like the training step's 262,141 no multiple of 16, and node counts that are
+    # (8,192 there), so that Triton specialises the integer sizes alike (Launch)
+    n = 48
+    src = torch.arange(n).repeat_interleave(4)[:-1]
+    dst = ((src + torch.tensor([0, 5, 17, 30]).repeat(n)[:-1]) % n)
     ptr = torch.tensor([0, n])
     es = EdgeSet.from_coo(src, dst, ptr, ptr)
     idx = (es.src, es.dst, es.row_ptr, es.col_ptr, es.col_perm)
@@ -159,6 +159,9 @@ def collect(nodes: list, block_r: int) -> list:
                                     block_r=block_r)
                 for dtype in (torch.float32, torch.float64)[:2 if i == 0 else 1]:
                     record_layers(dtype, phase, launches)
+            # the opt-in variants that change a kernel's code: seg_b2's stacked products
+            weave.CONFIG.update(b2_stack=1)
+            record_layers(torch.float32, phase, launches)
     finally:
         weave.CONFIG.clear()
         weave.CONFIG.update(saved)
@@ -203,7 +206,7 @@ def main(argv=None) -> int:
         what = launch.describe()
         try:
             src = ASTSource(fn=launch.fn, signature=launch.signature,
-                            constexprs=launch.constexprs)
+                            constexprs=launch.constexprs, attrs=launch.attrs)
             k = triton.compile(src, target=TARGET, options=launch.options)
             if not k.asm.get("cubin"):
                 raise RuntimeError("no cubin")

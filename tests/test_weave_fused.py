@@ -317,6 +317,45 @@ def test_nodes_per_step(first, mode):
     assert_same(ref, got, torch.float64)
 
 
+@pytest.mark.parametrize("nodes", [1, 2])
+@pytest.mark.parametrize("first,mode", CASES, ids=CASE_IDS)
+def test_b2_stacked_products(first, mode, nodes):
+    """CONFIG b2_stack = 1 (seg_b2 takes phi1's and phi2's products as one stacked product
+    each): the unfused layer's values and gradients, in fp32 and fp64, at one and two nodes a
+    step; and the same gradients as the unstacked kernel up to rounding."""
+    W.CONFIG.update(b2_nodes=nodes)
+    if INTERPRET:
+        W.CONFIG["block_r"] = 4
+    base = run_both(first, mode, torch.float32, seed=15, N=9, M=7, p=0.6)[1]
+    W.CONFIG["b2_stack"] = 1
+    ref, got = run_both(first, mode, torch.float32, seed=15, N=9, M=7, p=0.6)
+    assert_same(ref, got, torch.float32)
+    assert_same(base, got, torch.float32)
+    ref, got = run_both(first, mode, torch.float64, seed=16, N=9, M=7, p=0.6)
+    assert_same(ref, got, torch.float64)
+
+
+@pytest.mark.parametrize("cmid,cout", [(8, 24), (24, 8)])
+def test_b2_stack_with_unequal_widths(cmid, cout, monkeypatch):
+    """phi1 and phi2 of different widths: their blocks differ, where seg_b2 cannot stack
+    [dv | dy1]; with b2_stack = 1 it takes them apart and still matches the unfused layer."""
+    def layer_of(first, D, C, dtype, seed):
+        torch.manual_seed(seed)
+        layer = WeaveLayer(2 * D + 1 if first else 2 * C, cmid, cout).to(dtype)
+        with torch.no_grad():
+            for bn in (layer.bn_a, layer.bn_b):
+                bn.weight.uniform_(0.5, 1.5)
+                bn.bias.uniform_(-0.3, 0.3)
+            layer.act.weight.fill_(0.2)
+        return layer.to(DEV)
+
+    monkeypatch.setitem(globals(), "make_layer", layer_of)  # what run_both calls
+    W.CONFIG["b2_stack"] = 1
+    for first, mode in CASES:
+        ref, got = run_both(first, mode, torch.float32, C=cout, seed=17)
+        assert_same(ref, got, torch.float32)
+
+
 @pytest.mark.parametrize("P,N", [(1, 1), (64, 65), (128, 3), (129, 64), (300, 130)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_sum_rows_matches_torch_and_repeats(P, N, dtype, monkeypatch):
@@ -356,12 +395,13 @@ def test_dot_precision_setting(monkeypatch):
 def test_config_from_json(tmp_path, monkeypatch):
     assert W.config_from_json('{"fwd_warps": 1, "b2_programs": 256}') == dict(
         fwd_warps=1, b2_programs=256)
+    assert W.config_from_json('{"b2_stack": 0}') == {"b2_stack": 0}
     f = tmp_path / "best.json"
     f.write_text('{"block_r": 32}')
     assert W.config_from_json(str(f)) == {"block_r": 32}
     bad = ['{"seg_warps": 4}', '{"fwd_warps": 3}', '{"fwd_warps": 32}', '{"block_r": 0}',
            '{"b1_programs": 1.5}', '{"b1_programs": true}', '[1, 2]', '{"fwd_warps": ',
-           '{"fwd_nodes": 3}', '{"b2_nodes": 128}',
+           '{"fwd_nodes": 3}', '{"b2_nodes": 128}', '{"b2_stack": 2}', '{"b2_stack": true}',
            str(tmp_path / "missing.json")]
     for text in bad:
         with pytest.raises(ValueError, match="ESWN_FUSED_CONFIG"):

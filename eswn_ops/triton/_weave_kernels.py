@@ -650,6 +650,24 @@ def bn_bwd_kernel(part_p, PA, PB, stat_p, bnwa_p, bnwb_p, coef_p, gbn_p, gpw_p, 
 # per-program weight-gradient partials)
 # ------------------------------------------------------------------------------------------
 @triton.jit
+def _stack_rows(COUT, CMID, W2S, CIN, BC: tl.constexpr, BM: tl.constexpr):
+    """Rows s < BC + BM of the stack [W2 (COUT rows) | W1 (CMID rows)]: whether row s is a W2
+    row, its offset in its matrix (row s or s - BC, times that matrix's row stride) and its
+    mask."""
+    s = tl.arange(0, BC + BM)
+    s_w2 = s < BC
+    r = tl.where(s_w2, s, s - BC)
+    return s_w2, r * tl.where(s_w2, W2S, CIN), r < tl.where(s_w2, COUT, CMID)
+
+
+@triton.jit
+def _load_p(rp, rmask, ks, kmask, off, ACC: tl.constexpr):
+    """(R, K) tile: M[r, k] = rp[r][off + ks[k]] (rp: each row's pointer)."""
+    return tl.load(rp[:, None] + off + ks[None, :], mask=rmask[:, None] & kmask[None, :],
+                   other=0.0).to(ACC)
+
+
+@triton.jit
 def _store_blk(p, acc, rows, rmask, ks, kmask, stride, off):
     tl.store(p + rows[:, None] * stride + off + ks[None, :], acc,
              mask=rmask[:, None] & kmask[None, :])
@@ -661,16 +679,34 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
                  w1_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
                  HAS_PERM: tl.constexpr, MODE: tl.constexpr, IS_F64: tl.constexpr,
                  G: tl.constexpr, BR: tl.constexpr, BE: tl.constexpr, BO: tl.constexpr,
-                 BM: tl.constexpr, BC: tl.constexpr):
+                 BM: tl.constexpr, BC: tl.constexpr, STACK: tl.constexpr):
     ACC = tl.float64 if IS_F64 else tl.float32
     W2S = CIN + CMID
     ke, kem, ko, kom, cmv, cmm, cc, ccm = _channels(CE, CO, CMID, COUT, BE, BO, BM, BC)
     w2eT = _load_t(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)   # (BE, BC)
     w2oT = _load_t(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)   # (BO, BC)
-    w2e = _load_m(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)    # (BC, BE)
-    w2o = _load_m(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)    # (BC, BO)
-    w1e = _load_m(w1_p, cmv, cmm, ke, kem, CIN, OFF_E, ACC)   # (BM, BE)
-    w1o = _load_m(w1_p, cmv, cmm, ko, kom, CIN, OFF_O, ACC)   # (BM, BO)
+    if STACK:
+        # phi2's and phi1's rows stacked, [W2 rows | W1 rows] (BC + BM, .): the row pass then
+        # takes dz's edge parts and both layers' weight gradients as one product each with
+        # [dv | dy1] (R, BC + BM), half the products, weight tiles and accumulators of the
+        # layers apart (ptxas: fewer spills, benchmarks/NOTES.md); weave.py sets STACK only
+        # where BM == BC, which the join of dv and dy1 needs
+        tl.static_assert(BC == BM, "seg_b2 stacks [dv | dy1] only where BM == BC")
+        s_w2, s_off, svm = _stack_rows(COUT, CMID, W2S, CIN, BC, BM)
+        wsp = tl.where(s_w2, w2_p, w1_p) + s_off                  # (BC + BM,) row pointers
+        wse = _load_p(wsp, svm, ke, kem, OFF_E, ACC)             # (BC + BM, BE)
+        wso = _load_p(wsp, svm, ko, kom, OFF_O, ACC)             # (BC + BM, BO)
+        gwe = tl.zeros([BC + BM, BE], ACC)                      # [gW2e | gW1e], as wse
+        gwo = tl.zeros([BC + BM, BO], ACC)
+    else:
+        w2e = _load_m(w2_p, cc, ccm, ke, kem, W2S, OFF_E, ACC)    # (BC, BE)
+        w2o = _load_m(w2_p, cc, ccm, ko, kom, W2S, OFF_O, ACC)    # (BC, BO)
+        w1e = _load_m(w1_p, cmv, cmm, ke, kem, CIN, OFF_E, ACC)   # (BM, BE)
+        w1o = _load_m(w1_p, cmv, cmm, ko, kom, CIN, OFF_O, ACC)   # (BM, BO)
+        gw1e = tl.zeros([BM, BE], ACC)
+        gw1o = tl.zeros([BM, BO], ACC)
+        gw2e = tl.zeros([BC, BE], ACC)
+        gw2o = tl.zeros([BC, BO], ACC)
     w2h = _load_m(w2_p, cc, ccm, cmv, cmm, W2S, CIN, ACC)     # (BC, BM)
     b2 = tl.load(b2_p + cc, mask=ccm, other=0.0).to(ACC)
     if MODE == 0:
@@ -684,10 +720,6 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
     bw = tl.load(bnw_p + cc, mask=ccm, other=0.0).to(ACC)
     bb = tl.load(bnb_p + cc, mask=ccm, other=0.0).to(ACC)
     a = tl.load(pw_p).to(ACC)
-    gw1e = tl.zeros([BM, BE], ACC)
-    gw1o = tl.zeros([BM, BO], ACC)
-    gw2e = tl.zeros([BC, BE], ACC)
-    gw2o = tl.zeros([BC, BO], ACC)
     gw2h = tl.zeros([BC, BM], ACC)
     gw1n = tl.zeros([BM, BO], ACC)
     gw2n = tl.zeros([BC, BO], ACC)
@@ -698,7 +730,12 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
         steps = tl.max(end - start, axis=0)
         noff = nd[:, None] * CMID + cmv[None, :]
         h = tl.load(H_p + noff, mask=cmm[None, :], other=0.0).to(ACC)       # (G, BM)
-        ap = tl.load(ARG_p + noff, mask=cmm[None, :], other=-1).to(tl.int64)
+        if STACK:
+            # positions as stored, int32 (the fused layer takes E < 2^31): the per-row copy
+            # apr that a G > 1 step holds across its row loop costs half an int64 one's
+            ap = tl.load(ARG_p + noff, mask=cmm[None, :], other=-1)
+        else:
+            ap = tl.load(ARG_p + noff, mask=cmm[None, :], other=-1).to(tl.int64)
         ap = tl.where(valid[:, None], ap, -1)
         hq = _matvec(w2h, h) + b2[None, :]
         if MODE == 0:
@@ -732,28 +769,46 @@ def _seg_b2_body(pl, prow, S, E, x1_p, oth_p, ptr_p, perm_p, F_own_p, F_oth_p, H
                                                      w2eT, w2oT, hqr, mu, inv, bw, bb, a,
                                                      IS_F64, MODE, ACC)
             dv = tl.where(vm, kk[None, :] * (do - am[None, :] - vh * bm[None, :]), 0.0)
-            hit = (pos[:, None] == apr) & pm[:, None]
-            dy1 = tl.where(hit, dhr, 0.0)
-            dx = _mm(dv, w2e, IS_F64) + _mm(dy1, w1e, IS_F64)
-            du = _mm(dv, w2o, IS_F64) + _mm(dy1, w1o, IS_F64)
+            if STACK:
+                hit = (pos.to(tl.int32)[:, None] == apr) & pm[:, None]
+                dy1 = tl.where(hit, dhr, 0.0)
+                # [dv | dy1] (R, BC + BM): joined on a new last axis, moved before the channels
+                dvy = tl.reshape(tl.permute(tl.join(dv, dy1), (0, 2, 1)), (G * BR, BC + BM))
+                dx = _mm(dvy, wse, IS_F64)
+                du = _mm(dvy, wso, IS_F64)
+            else:
+                hit = (pos[:, None] == apr) & pm[:, None]
+                dy1 = tl.where(hit, dhr, 0.0)
+                dx = _mm(dv, w2e, IS_F64) + _mm(dy1, w1e, IS_F64)
+                du = _mm(dv, w2o, IS_F64) + _mm(dy1, w1o, IS_F64)
             tl.store(dx_p + row[:, None] * CE + ke[None, :], dx.to(dx_p.dtype.element_ty),
                      mask=pm[:, None] & kem[None, :])
             tl.store(du_p + row[:, None] * CO + ko[None, :], du.to(du_p.dtype.element_ty),
                      mask=pm[:, None] & kom[None, :])
-            dvt = tl.trans(dv)
-            dyt = tl.trans(dy1)
-            gw2e += _mm(dvt, x, IS_F64)
-            gw2o += _mm(dvt, u, IS_F64)
-            gw1e += _mm(dyt, x, IS_F64)
-            gw1o += _mm(dyt, u, IS_F64)
+            if STACK:
+                dvyt = tl.trans(dvy)
+                gwe += _mm(dvyt, x, IS_F64)
+                gwo += _mm(dvyt, u, IS_F64)
+            else:
+                dvt = tl.trans(dv)
+                dyt = tl.trans(dy1)
+                gw2e += _mm(dvt, x, IS_F64)
+                gw2o += _mm(dvt, u, IS_F64)
+                gw1e += _mm(dyt, x, IS_F64)
+                gw1o += _mm(dyt, u, IS_F64)
     # weight-gradient partials, flat layout [W1 (CMID, CIN) | b1 | W2 (COUT, W2S) | b2]
     base = part_p + prow * (CMID * CIN + CMID + COUT * W2S + COUT)
-    _store_blk(base, gw1e, cmv, cmm, ke, kem, CIN, OFF_E)
-    _store_blk(base, gw1o, cmv, cmm, ko, kom, CIN, OFF_O)
     tl.store(base + CMID * CIN + cmv, gb1, mask=cmm)
     base2 = base + CMID * CIN + CMID
-    _store_blk(base2, gw2e, cc, ccm, ke, kem, W2S, OFF_E)
-    _store_blk(base2, gw2o, cc, ccm, ko, kom, W2S, OFF_O)
+    if STACK:  # each stacked row into its matrix's part, as the weights were read
+        gsp = tl.where(s_w2, base2, base) + s_off
+        tl.store(gsp[:, None] + OFF_E + ke[None, :], gwe, mask=svm[:, None] & kem[None, :])
+        tl.store(gsp[:, None] + OFF_O + ko[None, :], gwo, mask=svm[:, None] & kom[None, :])
+    else:
+        _store_blk(base, gw1e, cmv, cmm, ke, kem, CIN, OFF_E)
+        _store_blk(base, gw1o, cmv, cmm, ko, kom, CIN, OFF_O)
+        _store_blk(base2, gw2e, cc, ccm, ke, kem, W2S, OFF_E)
+        _store_blk(base2, gw2o, cc, ccm, ko, kom, W2S, OFF_O)
     _store_blk(base2, gw2h, cc, ccm, cmv, cmm, W2S, CIN)
     tl.store(base2 + COUT * W2S + cc, gb2, mask=ccm)
     if MODE == 0:
@@ -768,20 +823,21 @@ def seg_b2_kernel(x1a_p, x1b_p, dst_p, src_p, ptr_a, ptr_b, perm_b, FA_p, FB_p, 
                   pw_p, NDA_p, NDB_p, dxa_p, dxb_p, dua_p, dub_p, dfoa_p, dfob_p, part_p,
                   w1_p, w2_p, b2_p, E, NA, NB, PA, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
                   MODE: tl.constexpr, IS_F64: tl.constexpr, G: tl.constexpr, BR: tl.constexpr,
-                  BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr):
+                  BE: tl.constexpr, BO: tl.constexpr, BM: tl.constexpr, BC: tl.constexpr,
+                  STACK: tl.constexpr):
     pid = tl.program_id(0)
     if pid < PA:
         _seg_b2_body(pid, pid, NA, E, x1a_p, dst_p, ptr_a, ptr_a, FA_p,
                      UA_p, HA_p, ARGA_p, dga_p, stat_p, coef_p,
                      bnwa_p, bnba_p, pw_p, NDA_p, dxa_p, dua_p, dfoa_p, part_p, w1_p, w2_p,
                      b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-                     False, MODE, IS_F64, G, BR, BE, BO, BM, BC)
+                     False, MODE, IS_F64, G, BR, BE, BO, BM, BC, STACK)
     else:
         _seg_b2_body(pid - PA, pid, NB, E, x1b_p, src_p, ptr_b, perm_b, FB_p,
                      UB_p, HB_p, ARGB_p, dgb_p, stat_p + 2 * BC,
                      coef_p + 3 * BC, bnwb_p, bnbb_p, pw_p, NDB_p, dxb_p, dub_p, dfob_p,
                      part_p, w1_p, w2_p, b2_p, NPP, CE, CO, CIN, CMID, COUT, OFF_E, OFF_O,
-                     True, MODE, IS_F64, G, BR, BE, BO, BM, BC)
+                     True, MODE, IS_F64, G, BR, BE, BO, BM, BC, STACK)
 
 
 # ------------------------------------------------------------------------------------------

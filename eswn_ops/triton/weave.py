@@ -69,9 +69,13 @@ MODE_FIRST, MODE_MEAN, MODE_TRANSPOSE = 0, 1, 2
 # (H200, 2026-12-21, commit 3ac03cd; benchmarks/RESULTS.md): one warp per program, 4 nodes a
 # step in fwd / b1 and 2 in b2, which took the five kernels' GPU time per step from 9.41 ms
 # (the earlier 4 warps, 1 node a step, b2 over 512 programs) to 5.54 ms.
+# b2_stack (0 or 1): seg_b2 takes phi1's and phi2's products of a row tile as one stacked
+# product each (STACK in _weave_kernels._seg_b2_body; where phi1 and phi2 have one block
+# width). Same results; fewer spills by ptxas (benchmarks/NOTES.md); off until timed on a card.
 CONFIG = {"fwd_programs": 1024, "b1_programs": 1024, "b2_programs": 2048,
           "node_programs": 4096, "block_r": 16, "fwd_warps": 1, "b1_warps": 1,
-          "b2_warps": 1, "node_warps": 1, "fwd_nodes": 4, "b1_nodes": 4, "b2_nodes": 2}
+          "b2_warps": 1, "node_warps": 1, "fwd_nodes": 4, "b1_nodes": 4, "b2_nodes": 2,
+          "b2_stack": 0}
 
 
 def _sum_rows(part: Tensor, P: int, N: int, dtype) -> Tensor:
@@ -108,8 +112,8 @@ def _bn_tile(BC: int) -> int:
 
 def config_from_json(text: str) -> dict:
     """The CONFIG keys of a JSON object (text, or the path of a file holding it), checked:
-    known keys only, positive ints, powers of two for block_r, the warp counts and the nodes
-    per step."""
+    known keys only, positive ints (b2_stack: 0 or 1), powers of two for block_r, the warp
+    counts and the nodes per step."""
     src = text
     if not text.lstrip().startswith("{"):
         if not os.path.isfile(text):
@@ -125,6 +129,10 @@ def config_from_json(text: str) -> dict:
     for key, val in cfg.items():
         if key not in CONFIG:
             raise ValueError(f"ESWN_FUSED_CONFIG: unknown key {key!r} (known: {sorted(CONFIG)})")
+        if key == "b2_stack":
+            if isinstance(val, bool) or val not in (0, 1):
+                raise ValueError(f"ESWN_FUSED_CONFIG: b2_stack must be 0 or 1, got {val!r}")
+            continue
         if isinstance(val, bool) or not isinstance(val, int) or val < 1:
             raise ValueError(f"ESWN_FUSED_CONFIG: {key} must be a positive int, got {val!r}")
         pow2 = key == "block_r" or key.endswith("_warps") or key.endswith("_nodes")
@@ -380,7 +388,7 @@ class _WeaveFn(torch.autograd.Function):
             dgA, dgB, stat, coef, bnaw, bnab, bnbw, bnbb, pw, NDA, NDB, dxa, dxb, dua, dub,
             dfoa, dfob, part2, w1, w2, b2, E, NA, NB, PA2, npp2, CE, CO, CIN, CMID, COUT,
             OFF_E, OFF_O, MODE=mode, IS_F64=f64, G=G, BR=BR, BE=BE, BO=BO, BM=BM, BC=BC,
-            num_warps=CONFIG["b2_warps"])
+            STACK=bool(CONFIG["b2_stack"]) and BM == BC, num_warps=CONFIG["b2_warps"])
         # 4. weight gradients
         gw = _sum_rows(part2, PA2 + PB2, NW, dt)
         o = 0
