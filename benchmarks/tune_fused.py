@@ -30,19 +30,20 @@ from eswn_ops.edge_set import pad_to_flat  # noqa: E402
 from eswn_ops.nn import ESWN  # noqa: E402
 from eswn_ops.triton import weave  # noqa: E402
 
-# kernel name -> the CONFIG keys of its own setting (warps, programs[, nodes per step])
+# kernel name -> the CONFIG keys of its own setting (warps, programs[, nodes per step][, the
+# stacked products of seg_b2])
 KERNELS = {"seg_fwd_kernel": ("fwd_warps", "fwd_programs", "fwd_nodes"),
            "seg_b1_kernel": ("b1_warps", "b1_programs", "b1_nodes"),
-           "seg_b2_kernel": ("b2_warps", "b2_programs", "b2_nodes"),
+           "seg_b2_kernel": ("b2_warps", "b2_programs", "b2_nodes", "b2_stack"),
            "node_fwd_kernel": ("node_warps", "node_programs"),
            "fin_node_kernel": ("node_warps", "node_programs")}
 
 
-def setting(progs, warps, br, nodes=1):
+def setting(progs, warps, br, nodes=1, stack=0):
     """One point of the sweep as CONFIG keys: b2 keeps half the programs (its per-program
     partial is the weight gradient) and at most 2 nodes per step (ptxas: it spills beyond),
-    the node kernels at least 4096 programs."""
-    cfg = dict(block_r=br)
+    the node kernels at least 4096 programs; stack: seg_b2's stacked products (b2_stack)."""
+    cfg = dict(block_r=br, b2_stack=stack)
     for keys in KERNELS.values():
         cfg[keys[0]] = warps
     cfg.update(fwd_programs=progs, b1_programs=progs, b2_programs=max(progs // 2, 256),
@@ -92,28 +93,30 @@ def main(argv=None):
     base = dict(weave.CONFIG)
     rows = []
     t_start = time.time()
-    # 1-4 nodes per step x 1-4 warps x 1024 / 4096 programs x 16/32-row tiles; ptxas
-    # (NOTES.md): fewer warps, or more nodes per step, put more node walks in flight per SM.
-    # Each new setting compiles the kernels again (~5-15 s), so the sweep stops at --budget s
-    # and the 16-row tiles (the shipped block_r) come first.
-    grid = [(p, w, br, g) for br in (16, 32) for g in (1, 2, 4) for w in (4, 2, 1)
-            for p in (1024, 4096)]
-    for progs, warps, br, nodes in grid:
+    # 1-4 nodes per step x 1-4 warps x 1024 / 4096 programs x 16/32-row tiles, and seg_b2
+    # with and without its stacked products at the 16-row tiles; ptxas (NOTES.md): fewer
+    # warps, or more nodes per step, put more node walks in flight per SM. Each new setting
+    # compiles the kernels again (~5-15 s), so the sweep stops at --budget s and the 16-row
+    # tiles (the shipped block_r) come first.
+    grid = [(p, w, br, g, st) for br in (16, 32) for g in (1, 2, 4) for w in (4, 2, 1)
+            for p in (1024, 4096) for st in ((0, 1) if br == 16 else (0,))]
+    for progs, warps, br, nodes, stack in grid:
         if time.time() - t_start > args.budget:
             print(f"budget of {args.budget:.0f} s spent: skipping the rest")
             break
         weave.CONFIG.clear()
-        weave.CONFIG.update(base, **setting(progs, warps, br, nodes))
+        weave.CONFIG.update(base, **setting(progs, warps, br, nodes, stack))
         try:
             layers_only()  # compile
             torch.cuda.synchronize()
             kt = fused_kernel_times(layers_only)
         except Exception as exc:  # a setting that does not compile or run (e.g. resources)
-            print(f"programs={progs} warps={warps} block_r={br} nodes={nodes}: "
+            print(f"programs={progs} warps={warps} block_r={br} nodes={nodes} "
+                  f"stack={stack}: "
                   f"{type(exc).__name__}: {exc}"[:300])
             continue
-        rows.append(dict(programs=progs, warps=warps, block_r=br, nodes=nodes, kernel_us=kt,
-                         sum_us=sum(kt.values())))
+        rows.append(dict(programs=progs, warps=warps, block_r=br, nodes=nodes, stack=stack,
+                         kernel_us=kt, sum_us=sum(kt.values())))
         print(json.dumps(rows[-1]), flush=True)
     weave.CONFIG.clear()
     weave.CONFIG.update(base)
@@ -137,7 +140,7 @@ def main(argv=None):
         if not cands:
             continue
         win = min(cands, key=lambda row: sum(row["kernel_us"].get(n, 0.0) for n in names))
-        s = setting(win["programs"], win["warps"], br, win["nodes"])
+        s = setting(win["programs"], win["warps"], br, win["nodes"], win["stack"])
         for k in keys:
             best[k] = s[k]
     timed = {}

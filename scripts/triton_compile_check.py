@@ -159,8 +159,10 @@ def collect(nodes: list, block_r: int) -> list:
                                     block_r=block_r)
                 for dtype in (torch.float32, torch.float64)[:2 if i == 0 else 1]:
                     record_layers(dtype, phase, launches)
-            # the opt-in variants that change a kernel's code: seg_b2's stacked products
-            weave.CONFIG.update(b2_stack=1)
+            # the opt-in variants that change a kernel's code, at the shipped nodes per step:
+            # seg_b2's stacked products
+            weave.CONFIG.update({k: v for k, v in saved.items() if k.endswith("_nodes")},
+                                b2_stack=1)
             record_layers(torch.float32, phase, launches)
     finally:
         weave.CONFIG.clear()

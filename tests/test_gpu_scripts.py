@@ -32,9 +32,10 @@ def test_tune_fused_settings_are_valid_configs():
         for warps in (1, 2, 4):
             for br in (16, 32):
                 for nodes in (1, 2, 4):
-                    cfg = tune_fused.setting(progs, warps, br, nodes)
-                    assert weave.config_from_json(json.dumps(cfg)) == cfg
-                    assert set(cfg) == set(weave.CONFIG)
+                    for stack in (0, 1):
+                        cfg = tune_fused.setting(progs, warps, br, nodes, stack)
+                        assert weave.config_from_json(json.dumps(cfg)) == cfg
+                        assert set(cfg) == set(weave.CONFIG)
     for keys in tune_fused.KERNELS.values():
         assert all(k in weave.CONFIG for k in keys)
 
