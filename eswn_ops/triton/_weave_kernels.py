@@ -51,10 +51,13 @@ DOT_PRECISION = tl.constexpr(_dot_precision())
 
 @triton.jit
 def _mm(a, b, IS_F64: tl.constexpr):
-    """a (M, K) @ b (K, N): tl.dot at DOT_PRECISION for fp32; a broadcast multiply-sum for
-    fp64."""
+    """a (M, K) @ b (K, N): tl.dot at DOT_PRECISION for fp32; for fp64 tl.dot as well, which
+    Triton lowers to the fp64 tensor-core MMA on sm_90 (IEEE fp64 products and sums). The
+    earlier broadcast multiply-sum held an (M, K, N) product in registers: seg_b2 in fp64
+    spilled 60-65 KB a thread and compiled in ~40 s a mode (ptxas, benchmarks/NOTES.md),
+    which kept the fp64 torch.compile test of the fused layer from finishing in a suite call."""
     if IS_F64:
-        r = tl.sum(a[:, :, None] * b[None, :, :], axis=1)
+        r = tl.dot(a, b, input_precision="ieee")
     else:
         r = tl.dot(a, b, input_precision=DOT_PRECISION)
     return r
