@@ -6,6 +6,7 @@ CUDA tensors when CUDA is available, else CPU tensors under the Triton interpret
 (TRITON_INTERPRET=1, set by conftest.py before triton is imported). Sizes are small.
 """
 import copy
+import functools
 import os
 
 import pytest
@@ -88,9 +89,11 @@ def reference_layer(state, es, layer, params, first, mode, update_stats=True):
     return gA, gB
 
 
-def make_layer(first, D, C, dtype, seed):
+def make_layer(first, D, C, dtype, seed, cmid=None, cout=None):
+    """A layer on D-wide point features (first) or C-wide edge states; phi1 / phi2 C wide
+    unless cmid / cout say otherwise."""
     torch.manual_seed(seed)
-    layer = WeaveLayer(2 * D + 1 if first else 2 * C, C, C).to(dtype)
+    layer = WeaveLayer(2 * D + 1 if first else 2 * C, cmid or C, cout or C).to(dtype)
     with torch.no_grad():
         for bn in (layer.bn_a, layer.bn_b):
             bn.weight.uniform_(0.5, 1.5)
@@ -339,17 +342,9 @@ def test_b2_stacked_products(first, mode, nodes):
 def test_b2_stack_with_unequal_widths(cmid, cout, monkeypatch):
     """phi1 and phi2 of different widths: their blocks differ, where seg_b2 cannot stack
     [dv | dy1]; with b2_stack = 1 it takes them apart and still matches the unfused layer."""
-    def layer_of(first, D, C, dtype, seed):
-        torch.manual_seed(seed)
-        layer = WeaveLayer(2 * D + 1 if first else 2 * C, cmid, cout).to(dtype)
-        with torch.no_grad():
-            for bn in (layer.bn_a, layer.bn_b):
-                bn.weight.uniform_(0.5, 1.5)
-                bn.bias.uniform_(-0.3, 0.3)
-            layer.act.weight.fill_(0.2)
-        return layer.to(DEV)
-
-    monkeypatch.setitem(globals(), "make_layer", layer_of)  # what run_both calls
+    # run_both builds its layer through make_layer (a later layer's state is cout wide)
+    monkeypatch.setitem(globals(), "make_layer",
+                        functools.partial(make_layer, cmid=cmid, cout=cout))
     W.CONFIG["b2_stack"] = 1
     for first, mode in CASES:
         ref, got = run_both(first, mode, torch.float32, C=cout, seed=17)
